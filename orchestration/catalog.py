@@ -1,0 +1,41 @@
+"""The services this version of softfuse can run: name -> module with a ``main(argv)``."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+SERVICES: dict[str, str] = {
+    "plant": "sim.plant_service",
+    "monitor": "services.monitor.service",
+}
+
+#: services of DESIGN.md that later issues build; named so the error can say so
+PLANNED = ("imu", "wire", "mocap", "fusion", "lqg", "valves", "log")
+
+
+class UnknownService(LookupError):
+    """A service name this version cannot run."""
+
+    def __init__(self, name: str) -> None:
+        available = ", ".join(sorted(SERVICES))
+        if name in PLANNED:
+            text = f"service {name!r} is not built yet in this version (available: {available})"
+        else:
+            text = f"no service named {name!r} (available: {available})"
+        super().__init__(text)
+
+
+def service_main(name: str) -> Callable[[list[str] | None], int]:
+    """The ``main`` of service ``name``."""
+    if name not in SERVICES:
+        raise UnknownService(name)
+    return importlib.import_module(SERVICES[name]).main
+
+
+def service_description(name: str) -> str:
+    module = importlib.import_module(SERVICES[name])
+    for value in vars(module).values():
+        if isinstance(value, type) and getattr(value, "NAME", None) == name:
+            return value.DESCRIPTION
+    return ""

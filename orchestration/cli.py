@@ -1,0 +1,144 @@
+"""The ``softfuse`` command."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from orchestration.catalog import (
+    PLANNED,
+    SERVICES,
+    UnknownService,
+    service_description,
+    service_main,
+)
+
+DESCRIPTION = """\
+softfuse: bending estimation (REKF over IMUs and draw-wire sensors) and LQG control of a
+pneumatic soft robot joint, as Zenoh microservices.
+
+Built so far: the message contract, the service runtime, the PCC model, the simulated plant, the
+monitor, and the deployment tools below. Not built yet: sensors, fusion, control, valves
+({}).""".format(", ".join(PLANNED))
+
+
+def _run_help() -> str:
+    rows = [f"  {name:10s} {service_description(name)}" for name in sorted(SERVICES)]
+    return "services:\n" + "\n".join(rows) + "\n\n`softfuse run NAME --help` lists its flags."
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="softfuse", description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "sim", help="run the whole system here against the simulated robot",
+        description="Embedded router plus every service of hosts.toml's `sim` host as separate "
+        "processes; prints live figures and a final table of messages sent and received.",
+    )
+    p.add_argument("--duration", type=float, default=20.0, metavar="S",
+                   help="stop after S seconds (default 20; Ctrl-C stops earlier)")
+    p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+
+    p = sub.add_parser(
+        "run", help="run one service in the foreground", description=_run_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("service", metavar="NAME", help="service to run")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the service's own flags")
+
+    p = sub.add_parser("up", help="start one host's services under a supervisor",
+                       description="Start the services hosts.toml assigns to HOST (and its "
+                       "router), restart any that crash (with backoff), stop all on SIGTERM.")
+    p.add_argument("host", metavar="HOST")
+    p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
+
+    sub.add_parser("router", help="run a standalone Zenoh router (`softfuse router --help`)")
+
+    p = sub.add_parser("units", help="write systemd unit files for one host's services")
+    p.add_argument("host", metavar="HOST")
+    p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
+    p.add_argument("-o", "--output", metavar="DIR", help="write files here (default: print)")
+    return parser
+
+
+def _up(host: str, hosts_file: str | None) -> int:
+    from orchestration.hosts import host_spec, load_deployment, router_command, service_command
+    from orchestration.supervisor import Child, Supervisor
+
+    deployment, source = load_deployment(hosts_file)
+    spec = host_spec(deployment, host, source)
+    children = [Child("router", router_command(spec))] if spec.router else []
+    children += [Child(n, service_command(deployment, host, spec, n)) for n in spec.services]
+    supervisor = Supervisor(children, spec.router[0] if spec.router else None)
+
+    def on_signal(_signum: int, _frame: Any) -> None:
+        supervisor.stop.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    supervisor.run()
+    return 0
+
+
+def _units(host: str, hosts_file: str | None, output: str | None) -> int:
+    from orchestration.hosts import host_spec, load_deployment
+    from orchestration.units import units
+
+    deployment, source = load_deployment(hosts_file)
+    spec = host_spec(deployment, host, source)
+    files = units(deployment, host, spec)
+    for name, text in files.items():
+        if output:
+            Path(output).mkdir(parents=True, exist_ok=True)
+            (Path(output) / name).write_text(text)
+            print(f"wrote {Path(output) / name}")
+        else:
+            print(f"# {name}\n{text}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.runtime.config import ConfigError
+
+    argv = sys.argv[1:] if argv is None else argv
+    # `run NAME ...` and `router ...` hand every later flag to the service or router parser
+    if len(argv) >= 2 and argv[0] == "run" and not argv[1].startswith("-"):
+        try:
+            entry = service_main(argv[1])
+        except UnknownService as exc:
+            print(f"softfuse run: {exc}", file=sys.stderr)
+            return 2
+        return entry(argv[2:])
+    if argv and argv[0] == "router":
+        from orchestration.router import main as router_main
+
+        return router_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "sim":
+            from orchestration.sim_command import run_sim
+
+            return run_sim(args.duration, args.json, args.hosts)
+        if args.command == "up":
+            return _up(args.host, args.hosts)
+        if args.command == "units":
+            return _units(args.host, args.hosts, args.output)
+    except ConfigError as exc:
+        print(f"softfuse {args.command}: configuration error: {exc}", file=sys.stderr)
+        return 2
+    build_parser().print_help()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,92 @@
+"""hosts.toml: the deployment, validated; the command line that starts each service."""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from orchestration.catalog import SERVICES, UnknownService
+from services.runtime.config import ConfigError, ZenohSettings, convert_config
+
+
+class HostSpec(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """One host of hosts.toml."""
+
+    services: list[str] = []
+    router: list[str] = []  # listen endpoints of a router this host runs (empty: none)
+    zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)
+    params: dict[str, dict[str, Any]] = {}  # service name -> parameter overrides
+
+
+class Deployment(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """All of hosts.toml."""
+
+    robot: str = "trunk"
+    hosts: dict[str, HostSpec] = {}
+
+
+def default_hosts_text() -> str:
+    return resources.files("orchestration").joinpath("hosts.toml").read_text()
+
+
+def load_deployment(path: str | Path | None = None) -> tuple[Deployment, str]:
+    """Read hosts.toml (the packaged one when ``path`` is None); returns it and its source."""
+    if path is None:
+        source, text = "orchestration/hosts.toml", default_hosts_text()
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except FileNotFoundError:
+            raise ConfigError(source, "<file>", "no such file") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "<file>", f"not valid TOML: {exc}") from None
+    return convert_config(data, Deployment, source), source
+
+
+def host_spec(deployment: Deployment, host: str, source: str) -> HostSpec:
+    if host not in deployment.hosts:
+        known = ", ".join(sorted(deployment.hosts))
+        raise ConfigError(source, f"hosts.{host}", f"no such host (hosts: {known})")
+    spec = deployment.hosts[host]
+    for name in spec.services:
+        if name not in SERVICES:
+            raise ConfigError(source, f"hosts.{host}.services", str(UnknownService(name)))
+    return spec
+
+
+def service_command(deployment: Deployment, host: str, spec: HostSpec, name: str) -> list[str]:
+    """The argv that starts service ``name`` of ``host`` (``python -m orchestration.cli run``)."""
+    z = spec.zenoh
+    argv = [sys.executable, "-m", "orchestration.cli", "run", name]
+    argv += ["--robot", deployment.robot, "--host", host, "--mode", z.mode]
+    for ep in z.listen:
+        argv += ["--listen", ep]
+    for ep in z.connect:
+        argv += ["--connect", ep]
+    argv.append("--multicast-scouting" if z.multicast_scouting else "--no-multicast-scouting")
+    for key, value in spec.params.get(name, {}).items():
+        argv += ["--set", f"{key}={_toml_value(value)}"]
+    return argv
+
+
+def router_command(spec: HostSpec) -> list[str]:
+    argv = [sys.executable, "-m", "orchestration.cli", "router"]
+    for ep in spec.router:
+        argv += ["--listen", ep]
+    return argv
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)

@@ -1,0 +1,58 @@
+"""``softfuse router``: a standalone Zenoh router (pi-high's, or the embedded one of ``sim``)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+import zenoh
+
+from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
+from services.runtime.session import zenoh_config
+
+log = logging.getLogger("softfuse.router")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="softfuse router", description="Run a Zenoh router.")
+    p.add_argument(
+        "--listen", action="append", metavar="ENDPOINT",
+        help=f"listen endpoint (default {DEFAULT_ROUTER_ENDPOINT}); repeat for several",
+    )
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another router to connect to")
+    p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(message)s")
+    settings = ZenohSettings(
+        mode="router",
+        listen=args.listen or [DEFAULT_ROUTER_ENDPOINT],
+        connect=args.connect,
+        multicast_scouting=args.multicast_scouting,
+    )
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: Any) -> None:
+        stop.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    try:
+        session = zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as exc:
+        print(f"softfuse router: cannot listen on {settings.listen}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        log.info("listening on %s", ", ".join(settings.listen))
+        stop.wait()
+    finally:
+        session.close()
+    return 0

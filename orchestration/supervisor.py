@@ -1,0 +1,139 @@
+"""Supervise a host's service processes: start, restart with backoff on a crash, stop all.
+
+A child that exits with code 2 (a configuration error) is not restarted: it would only fail
+again. Any other exit is a crash and restarts after a backoff that doubles from 0.5 s to 10 s
+and resets once the child has run for 10 s.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+
+log = logging.getLogger("softfuse.supervisor")
+
+CONFIG_ERROR_EXIT = 2
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 10.0
+HEALTHY_AFTER_S = 10.0
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    argv: list[str]
+    process: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff_s: float = BACKOFF_START_S
+    restart_at: float | None = None
+    given_up: bool = False
+    exit_codes: list[int] = field(default_factory=list)
+
+
+def wait_for_tcp(endpoint: str, timeout_s: float, stop: threading.Event) -> bool:
+    """Wait until ``tcp/HOST:PORT`` accepts connections (a router is up)."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    host = "127.0.0.1" if host in ("0.0.0.0", "[::]") else host.strip("[]")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            stop.wait(0.05)
+    return False
+
+
+class Supervisor:
+    """Runs ``children`` until ``stop`` is set; the first child may be a router to wait for.
+
+    Parameters
+    ----------
+    children : list of Child
+        Started in order.
+    router_endpoint : str or None
+        If the first child is a router: wait for this endpoint before starting the others.
+    """
+
+    def __init__(self, children: list[Child], router_endpoint: str | None = None) -> None:
+        self.children = children
+        self.router_endpoint = router_endpoint
+        self.stop = threading.Event()
+        self.router_up = False
+
+    def _start(self, child: Child) -> None:
+        child.process = subprocess.Popen(child.argv)
+        child.started_at = time.monotonic()
+        child.restart_at = None
+        log.info("started %s (pid %d)", child.name, child.process.pid)
+
+    def start_all(self) -> None:
+        for i, child in enumerate(self.children):
+            self._start(child)
+            if i == 0 and self.router_endpoint is not None:
+                self.router_up = wait_for_tcp(self.router_endpoint, 10.0, self.stop)
+                if not self.router_up:
+                    log.error("router did not come up on %s", self.router_endpoint)
+                    return
+
+    def poll(self) -> None:
+        """Restart crashed children whose backoff has passed."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.given_up or child.process is None:
+                continue
+            code = child.process.poll()
+            if code is None:
+                if now - child.started_at > HEALTHY_AFTER_S:
+                    child.backoff_s = BACKOFF_START_S
+                continue
+            if child.restart_at is None:
+                child.exit_codes.append(code)
+                if code == CONFIG_ERROR_EXIT:
+                    log.error("%s: configuration error (exit 2); not restarting", child.name)
+                    child.given_up = True
+                    continue
+                child.restart_at = now + child.backoff_s
+                log.warning(
+                    "%s exited with %d; restarting in %.1f s", child.name, code, child.backoff_s
+                )
+                child.backoff_s = min(child.backoff_s * 2.0, BACKOFF_MAX_S)
+            elif now >= child.restart_at:
+                child.restarts += 1
+                self._start(child)
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Start everything, supervise until stopped (or ``duration_s``), then stop all."""
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            self.start_all()
+            while not self.stop.wait(0.1):
+                self.poll()
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+        finally:
+            self.stop_all()
+
+    def stop_all(self, grace_s: float = 3.0) -> None:
+        """SIGTERM every child (services first, the router last), SIGKILL after ``grace_s``."""
+        for group in (self.children[1:], self.children[:1]) if self.router_endpoint else (
+            self.children,
+        ):
+            alive = [c for c in group if c.process is not None and c.process.poll() is None]
+            for child in alive:
+                child.process.terminate()
+            deadline = time.monotonic() + grace_s
+            for child in alive:
+                try:
+                    child.process.wait(timeout=max(deadline - time.monotonic(), 0.01))
+                except subprocess.TimeoutExpired:
+                    log.error("%s did not stop within %.1f s; killing it", child.name, grace_s)
+                    child.process.kill()
+                    child.process.wait()

@@ -1,0 +1,44 @@
+"""systemd unit files for one host's services (``softfuse units HOST``)."""
+
+from __future__ import annotations
+
+import shlex
+
+from orchestration.hosts import Deployment, HostSpec, router_command, service_command
+
+TEMPLATE = """\
+[Unit]
+Description=softfuse {name} on {host}
+After=network-online.target{after}
+Wants=network-online.target
+
+[Service]
+Type=simple
+ExecStart={exec_start}
+Restart=on-failure
+RestartSec=1
+KillSignal=SIGTERM
+TimeoutStopSec=3
+User=softfuse
+SupplementaryGroups=i2c spi gpio
+
+[Install]
+WantedBy=multi-user.target
+"""
+
+
+def units(deployment: Deployment, host: str, spec: HostSpec) -> dict[str, str]:
+    """File name -> unit text, one per service (and the router where the host runs one)."""
+    out = {}
+    after = ""
+    if spec.router:
+        out["softfuse-router.service"] = TEMPLATE.format(
+            name="router", host=host, after="", exec_start=shlex.join(router_command(spec))
+        )
+        after = " softfuse-router.service"
+    for name in spec.services:
+        argv = service_command(deployment, host, spec, name)
+        out[f"softfuse-{name}.service"] = TEMPLATE.format(
+            name=name, host=host, after=after, exec_start=shlex.join(argv)
+        )
+    return out

@@ -1,0 +1,37 @@
+"""The wire contract of softfuse: message types, key expressions and the codec.
+
+``from schemas import ImuRaw, encode, decode, SchemaError, keys``
+"""
+
+from schemas import keys
+from schemas.codec import SchemaError, decode, decode_as, encode
+from schemas.messages import (
+    ALL_MESSAGES,
+    EstimatorName,
+    EStop,
+    EStopAction,
+    Health,
+    ImuAngles,
+    ImuRaw,
+    Message,
+    MocapAngle,
+    MocapPose,
+    PressureCommand,
+    PressureMeasured,
+    Reference,
+    ReferenceMode,
+    SensorReport,
+    SensorStatus,
+    SimTruth,
+    StateEstimate,
+    ValveState,
+    ValveStatus,
+    WireSample,
+)
+
+__all__ = [
+    "ALL_MESSAGES", "EStop", "EStopAction", "EstimatorName", "Health", "ImuAngles", "ImuRaw",
+    "Message", "MocapAngle", "MocapPose", "PressureCommand", "PressureMeasured", "Reference",
+    "ReferenceMode", "SchemaError", "SensorReport", "SensorStatus", "SimTruth", "StateEstimate",
+    "ValveState", "ValveStatus", "WireSample", "decode", "decode_as", "encode", "keys",
+]

@@ -1,0 +1,1 @@
+"""lqg: the LQG controller -> valves/command. Not yet built (control issue)."""

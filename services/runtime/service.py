@@ -1,0 +1,150 @@
+"""How a service process lives: parse flags, load config, open Zenoh, run, shut down cleanly.
+
+A service is a class with ``NAME``, a ``Params`` struct and ``run()``; its module's ``main()``
+is ``run_service(TheService, argv)``. ``python -m services.<name>`` and ``softfuse run <name>``
+both end up here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Any, ClassVar
+
+import msgspec
+
+from services.runtime.config import (
+    ConfigError,
+    ServiceConfig,
+    load_config,
+    load_params,
+    parse_assignment,
+)
+from services.runtime.node import Node
+from services.runtime.session import open_session
+
+log = logging.getLogger("softfuse")
+
+
+class Service:
+    """Base of every service: the logic class gets a ``Node`` and its validated ``Params``.
+
+    Subclasses set ``NAME`` and ``Params`` and implement ``run()``, which must return soon after
+    ``self.node.stop`` is set (use ``self.node.every(rate_hz)`` or ``self.node.stop.wait()``).
+    """
+
+    NAME: ClassVar[str] = ""
+    DESCRIPTION: ClassVar[str] = ""
+
+    class Params(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+        """No parameters."""
+
+    def __init__(self, node: Node, params: Any) -> None:
+        self.node = node
+        self.params = params
+
+    def run(self) -> None:
+        self.node.stop.wait()
+
+
+def argument_parser(cls: type[Service]) -> argparse.ArgumentParser:
+    """The flags every service takes (zenoh-python examples' style)."""
+    parser = argparse.ArgumentParser(
+        prog=f"softfuse run {cls.NAME}", description=cls.DESCRIPTION or cls.__doc__
+    )
+    parser.add_argument("--config", metavar="FILE", help="TOML configuration file")
+    parser.add_argument("--robot", help="robot name in softfuse/{robot}/... (default trunk)")
+    parser.add_argument("--host", help="host name reported in Health")
+    parser.add_argument("--mode", choices=["router", "peer", "client"], help="Zenoh mode")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="listen endpoint")
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT",
+        help="endpoint to connect to (default tcp/127.0.0.1:7447)",
+    )
+    scouting = parser.add_mutually_exclusive_group()
+    scouting.add_argument(
+        "--multicast-scouting", dest="scouting", action="store_true", default=None,
+        help="enable multicast scouting",
+    )
+    scouting.add_argument(
+        "--no-multicast-scouting", dest="scouting", action="store_false",
+        help="disable multicast scouting (the default)",
+    )
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="set a service parameter, e.g. --set rate_hz=50 (TOML value)",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> ServiceConfig:
+    """Merge the file with the flags; flags win."""
+    overrides: dict[str, Any] = {}
+    for name in ("robot", "host"):
+        if getattr(args, name):
+            overrides[name] = getattr(args, name)
+    if args.mode:
+        overrides["zenoh.mode"] = args.mode
+    if args.listen:
+        overrides["zenoh.listen"] = args.listen
+    if args.connect:
+        overrides["zenoh.connect"] = args.connect
+    if args.scouting is not None:
+        overrides["zenoh.multicast_scouting"] = args.scouting
+    for text in args.set:
+        key, value = parse_assignment(text)
+        overrides[f"params.{key}"] = value
+    return load_config(args.config, overrides)
+
+
+def run_service(cls: type[Service], argv: list[str] | None = None) -> int:
+    """Run ``cls`` until SIGINT/SIGTERM; returns the process exit code.
+
+    Exit codes: 0 clean stop, 2 configuration error, 1 the service failed.
+    """
+    args = argument_parser(cls).parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format=f"%(asctime)s {cls.NAME} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        config = config_from_args(args)
+        params = load_params(config, cls.Params, args.config or "<command line>")
+    except ConfigError as exc:
+        print(f"softfuse {cls.NAME}: configuration error: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("%s received, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        session = open_session(config.zenoh, stop)
+        if session is None:  # stopped while waiting for a router
+            return 0
+        with session:
+            node = Node(session, cls.NAME, config.robot, config.host)
+            node.stop = stop
+            try:
+                service = cls(node, params)
+                node.start()
+                log.info("started (robot %s, zenoh %s)", config.robot, config.zenoh.mode)
+                service.run()
+            except Exception as exc:  # noqa: BLE001 - report in one line, exit non-zero
+                log.error("failed: %r", exc, exc_info=args.verbose)
+                return 1
+            finally:
+                node.close()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    log.info("stopped")
+    return 0

@@ -1,0 +1,52 @@
+"""A Zenoh session from softfuse's settings (the zenoh-python examples' shared helper)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+
+import zenoh
+
+from services.runtime.config import ZenohSettings
+
+log = logging.getLogger("softfuse")
+
+#: how long one client attempt waits for a router before ``open_session`` tries again
+CLIENT_ATTEMPT_TIMEOUT_MS = 500
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config`` for mode, endpoints and multicast scouting."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    if settings.mode == "client":
+        # a client fails at once without a router (DESIGN.md pitfalls); wait a little per
+        # attempt, and let open_session retry so that a stop request is seen in between
+        conf.insert_json5("connect/timeout_ms", str(CLIENT_ATTEMPT_TIMEOUT_MS))
+    return conf
+
+
+def open_session(
+    settings: ZenohSettings, stop: threading.Event | None = None
+) -> zenoh.Session | None:
+    """Open a session; the caller closes it (``with`` or ``finally``).
+
+    A client retries until a router answers or ``stop`` is set (then ``None`` is returned);
+    peers and routers open at once (peers keep retrying their connect endpoints themselves).
+    """
+    warned = False
+    while True:
+        try:
+            return zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as exc:
+            if settings.mode != "client" or stop is None:
+                raise
+            if not warned:
+                log.warning("no Zenoh router at %s yet (%s); retrying", settings.connect, exc)
+                warned = True
+        if stop.wait(0.2):
+            return None

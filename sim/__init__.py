@@ -1,0 +1,1 @@
+"""The simulated world: the true plant (dynamics plus pneumatics) and, later, device emulators."""

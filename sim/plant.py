@@ -1,0 +1,97 @@
+"""The true plant: the PCC joint (model/) driven through an asymmetric pneumatic lag.
+
+Integrated with classic RK4 at a fixed substep (1 ms by default, >= 1 kHz): this is the world
+the estimators are judged against, so it uses its own integrator, not the filters' step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+
+from model.dynamics import Vec2, Vec3, dynamics
+from model.parameters import JointParameters
+
+
+class PneumaticLag(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """First-order chamber response to the regulator set point, slower when deflating.
+
+    Attributes
+    ----------
+    inflate_tau_s : float
+        Time constant while the set point is above the chamber pressure.
+    deflate_tau_s : float
+        Time constant while it is below (no vacuum: deflation is slow).
+    """
+
+    inflate_tau_s: float = 0.08
+    deflate_tau_s: float = 0.35
+
+    def __post_init__(self) -> None:
+        for name in ("inflate_tau_s", "deflate_tau_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+
+    def advance(self, pressure_pa: Vec3, command_pa: Vec3, dt_s: float) -> Vec3:
+        """Exact first-order step of each chamber toward its set point over dt_s."""
+        out = []
+        for p, c in zip(pressure_pa, command_pa, strict=True):
+            tau = self.inflate_tau_s if c > p else self.deflate_tau_s
+            out.append(c + (p - c) * math.exp(-dt_s / tau))
+        return (out[0], out[1], out[2])
+
+
+class Plant:
+    """The simulated joint's true state, advanced in fixed substeps.
+
+    Parameters
+    ----------
+    joint : JointParameters
+        The true parameters (nominal scaled by the scenario's ``truth``).
+    lag : PneumaticLag
+        Chamber dynamics.
+    substep_s : float
+        RK4 step, at most 1 ms for a >= 1 kHz integration.
+    """
+
+    def __init__(
+        self, joint: JointParameters, lag: PneumaticLag, substep_s: float = 1e-3
+    ) -> None:
+        if not 0.0 < substep_s <= 1e-3:
+            raise ValueError(f"substep_s must be in (0, 0.001], got {substep_s!r}")
+        self.joint = joint
+        self.lag = lag
+        self.substep_s = substep_s
+        self.x: Vec2 = (0.0, 0.0)
+        self.pressure_pa: Vec3 = (0.0, 0.0, 0.0)
+        self.command_pa: Vec3 = (0.0, 0.0, 0.0)
+        self.qdd_rps2 = 0.0
+        self.t_s = 0.0
+
+    def advance(self, duration_s: float, command_pa: Vec3) -> None:
+        """Hold ``command_pa`` for ``duration_s`` (whole substeps plus one shorter remainder)."""
+        self.command_pa = command_pa
+        remaining = duration_s
+        while remaining > 1e-12:
+            h = min(self.substep_s, remaining)
+            self._rk4(h)
+            remaining -= h
+
+    def _rk4(self, h: float) -> None:
+        p = self.joint
+        u0 = self.pressure_pa
+        u1 = self.lag.advance(u0, self.command_pa, h)
+        um = self.lag.advance(u0, self.command_pa, 0.5 * h)
+        x = self.x
+        k1 = dynamics(x, u0, p)
+        k2 = dynamics((x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1]), um, p)
+        k3 = dynamics((x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1]), um, p)
+        k4 = dynamics((x[0] + h * k3[0], x[1] + h * k3[1]), u1, p)
+        self.x = (
+            x[0] + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+            x[1] + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+        )
+        self.pressure_pa = u1
+        self.qdd_rps2 = dynamics(self.x, u1, p)[1]
+        self.t_s += h

@@ -1,0 +1,27 @@
+"""Shared fixtures: free loopback ports and Zenoh settings for tests (scouting always off)."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+from services.runtime.config import ZenohSettings
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A fresh tcp/127.0.0.1 endpoint nobody listens on yet."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def peer(listen: list[str] | None = None, connect: list[str] | None = None) -> ZenohSettings:
+    return ZenohSettings(
+        mode="peer", listen=listen or [], connect=connect or [], multicast_scouting=False
+    )
