@@ -48,7 +48,16 @@ def load_deployment(path: str | Path | None = None) -> tuple[Deployment, str]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(source, "<file>", f"not valid TOML: {exc}") from None
-    return convert_config(data, Deployment, source), source
+    hosts = data.pop("hosts", {})
+    if not isinstance(hosts, dict):
+        raise ConfigError(source, "hosts", "expected a table of hosts")
+    deployment = convert_config(data, Deployment, source)
+    # one host at a time, so that an error names the host rather than "hosts[...]"
+    deployment.hosts = {
+        name: convert_config(entry, HostSpec, source, prefix=f"hosts.{name}.")
+        for name, entry in hosts.items()
+    }
+    return deployment, source
 
 
 def host_spec(deployment: Deployment, host: str, source: str) -> HostSpec:

@@ -76,7 +76,27 @@ def convert_config(data: Any, cls: type, source: str, prefix: str = "") -> Any:
         missing = re.search(r"missing required field `([^`]+)`", problem)
         if missing:
             field = f"{field}.{missing.group(1)}" if match else missing.group(1)
+        choices = _choices(cls, field)
+        if choices:
+            problem = f"{problem}; expected one of {', '.join(map(repr, choices))}"
         raise ConfigError(source, f"{prefix}{field}", problem) from None
+
+
+def _choices(cls: type, dotted: str) -> list[Any]:
+    """The allowed values of a Literal or Enum field at ``dotted``, else []."""
+    info: Any = msgspec.inspect.type_info(cls)
+    for part in dotted.split("."):
+        if not isinstance(info, msgspec.inspect.StructType):
+            return []
+        fields = {f.name: f.type for f in info.fields}
+        if part not in fields:
+            return []
+        info = fields[part]
+    if isinstance(info, msgspec.inspect.LiteralType):
+        return list(info.values)
+    if isinstance(info, msgspec.inspect.EnumType):
+        return [m.value for m in info.cls]
+    return []
 
 
 def _field_names(cls: type, dotted: str) -> list[str]:

@@ -1,0 +1,152 @@
+"""Two services as separate processes over a real Zenoh router on 127.0.0.1 (scouting off).
+
+The plant publishes sim/truth at 100 Hz; the monitor receives it. The test injects garbage on
+the same key; it must be dropped and counted in the monitor's Health while the valid traffic
+arrives with no loss; SIGTERM stops each process within 1 s.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from orchestration.supervisor import wait_for_tcp
+from schemas import Health, SchemaError, decode, keys
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
+
+ROBOT = "itest"
+GARBAGE = [b"\xc1", b"", b"\x81\xa1v\x01", b"\x93\x01\x02\x03", b"not msgpack"]
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "orchestration.cli", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )
+
+
+def _stop(proc: subprocess.Popen) -> float:
+    started = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=5)
+    return time.monotonic() - started
+
+
+class HealthWatch:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.latest: dict[str, Health] = {}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = decode(str(sample.key_expr), sample.payload.to_bytes())
+        except SchemaError as exc:  # the test must see it: a Health that does not decode
+            raise AssertionError(f"undecodable Health: {exc}") from exc
+        with self.lock:
+            self.latest[message.service] = message
+
+    def get(self, service: str) -> Health | None:
+        with self.lock:
+            return self.latest.get(service)
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_two_services_over_a_router(endpoint):
+    router = _spawn("router", "--listen", endpoint)
+    procs = [router]
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event()), "router did not start"
+        common = ["--robot", ROBOT, "--mode", "client", "--connect", endpoint,
+                  "--no-multicast-scouting"]
+        monitor = _spawn("run", "monitor", *common, "--set", "report_s=0")
+        procs.append(monitor)
+        watch = HealthWatch()
+        settings = ZenohSettings(mode="client", connect=[endpoint])
+        with open_session(settings) as session:
+            sub = session.declare_subscriber(f"softfuse/{ROBOT}/health/*", watch.on_sample)
+            assert _wait(lambda: watch.get("monitor") is not None, 10.0), "monitor silent"
+            plant = _spawn("run", "plant", *common, "--set", "rate_hz=100")
+            procs.append(plant)
+            assert _wait(lambda: watch.get("plant") is not None, 10.0), "plant silent"
+            truth_key = keys.full_key(ROBOT, keys.SIM_TRUTH)
+            injector = session.declare_publisher(truth_key)
+            injected = 0
+            for _ in range(40):  # 200 bad payloads over 2 s, interleaved with the real ones
+                for payload in GARBAGE:
+                    injector.put(payload)
+                    injected += 1
+                time.sleep(0.05)
+            injector.undeclare()
+            time.sleep(1.0)
+
+            plant_stop_s = _stop(plant)
+            assert plant.returncode == 0
+            final_plant = watch.get("plant")
+            sent = final_plant.published[truth_key]
+
+            def monitor_caught_up() -> bool:
+                h = watch.get("monitor")
+                return h is not None and h.received.get(truth_key, 0) >= sent
+
+            assert _wait(monitor_caught_up, 5.0), "monitor never received everything"
+            final_monitor = watch.get("monitor")
+            sub.undeclare()
+
+        received = final_monitor.received[truth_key]
+        print(f"\nsim/truth: sent {sent}, received {received}, "
+              f"lost {final_monitor.dropped.get(truth_key, 0)}, "
+              f"garbage injected {injected}, counted {final_monitor.decode_errors[truth_key]}")
+        assert received == sent
+        assert final_monitor.dropped.get(truth_key, 0) == 0
+        assert final_monitor.decode_errors[truth_key] == injected
+        assert sent > 250  # 100 Hz for more than 3 s
+
+        monitor_stop_s = _stop(monitor)
+        assert monitor.returncode == 0
+        print(f"SIGTERM to exit: plant {plant_stop_s:.3f} s, monitor {monitor_stop_s:.3f} s")
+        assert plant_stop_s < 1.0
+        assert monitor_stop_s < 1.0
+        assert _stop(router) < 1.0
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for proc in procs:
+            out = proc.stdout.read() if proc.stdout else ""
+            assert "Traceback" not in out, out
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_service_waiting_for_a_router_still_stops(endpoint, signum):
+    """A client with no router keeps retrying, and a signal still ends it within 1 s."""
+    proc = _spawn("run", "monitor", "--mode", "client", "--connect", endpoint)
+    try:
+        time.sleep(1.5)
+        assert proc.poll() is None
+        started = time.monotonic()
+        proc.send_signal(signum)
+        proc.wait(timeout=5)
+        assert time.monotonic() - started < 1.0
+        assert proc.returncode == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

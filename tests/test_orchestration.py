@@ -1,0 +1,143 @@
+"""hosts.toml, the supervisor, systemd units and the softfuse command line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from orchestration.catalog import SERVICES
+from orchestration.cli import main as cli_main
+from orchestration.hosts import host_spec, load_deployment, router_command, service_command
+from orchestration.supervisor import CONFIG_ERROR_EXIT, Child, Supervisor
+from orchestration.units import units
+from services.runtime.config import ConfigError
+
+
+def test_packaged_hosts_file_describes_the_four_hosts_and_sim():
+    deployment, _ = load_deployment()
+    assert {"pi-low", "pi-high", "mocap", "laptop", "sim"} <= set(deployment.hosts)
+    assert deployment.hosts["pi-high"].router  # pi-high runs the router
+    assert "valves" in deployment.hosts["pi-low"].services
+    for name in ("pi-low", "mocap", "laptop"):
+        assert deployment.hosts[name].zenoh.mode == "client"
+        assert deployment.hosts[name].zenoh.connect == ["tcp/pi-high.local:7447"]
+
+
+def test_unbuilt_services_are_named_clearly():
+    deployment, source = load_deployment()
+    with pytest.raises(ConfigError, match="not built yet") as info:
+        host_spec(deployment, "pi-high", source)
+    assert info.value.field == "hosts.pi-high.services"
+
+
+def test_unknown_host(tmp_path):
+    deployment, source = load_deployment()
+    with pytest.raises(ConfigError, match="no such host"):
+        host_spec(deployment, "pi-medium", source)
+
+
+def test_bad_hosts_file_names_field(tmp_path):
+    path = tmp_path / "hosts.toml"
+    path.write_text('[hosts.a]\nservices = "plant"\n')
+    with pytest.raises(ConfigError) as info:
+        load_deployment(path)
+    assert info.value.field == "hosts.a.services" and str(path) == info.value.source
+
+
+def test_service_command_carries_zenoh_settings_and_params():
+    deployment, source = load_deployment()
+    spec = host_spec(deployment, "sim", source)
+    argv = service_command(deployment, "sim", spec, "monitor")
+    assert argv[:5] == [sys.executable, "-m", "orchestration.cli", "run", "monitor"]
+    assert ["--connect", "tcp/127.0.0.1:7447"] == argv[argv.index("--connect"):][:2]
+    assert "--no-multicast-scouting" in argv
+    assert "report_s=0.0" in argv
+    assert router_command(spec)[-2:] == ["--listen", "tcp/127.0.0.1:7447"]
+
+
+def test_units_for_a_host_with_a_router(tmp_path):
+    path = tmp_path / "hosts.toml"
+    path.write_text('[hosts.box]\nrouter = ["tcp/0.0.0.0:7447"]\nservices = ["plant"]\n'
+                    'zenoh = { mode = "client", connect = ["tcp/127.0.0.1:7447"] }\n')
+    deployment, source = load_deployment(path)
+    files = units(deployment, "box", host_spec(deployment, "box", source))
+    assert set(files) == {"softfuse-router.service", "softfuse-plant.service"}
+    plant = files["softfuse-plant.service"]
+    assert "Restart=on-failure" in plant and "After=network-online.target softfuse-router" in plant
+    assert "orchestration.cli run plant" in plant
+
+
+def _child(name: str, code: str) -> Child:
+    return Child(name, [sys.executable, "-c", code])
+
+
+def test_supervisor_restarts_crashes_with_backoff_and_not_config_errors():
+    crasher = _child("crasher", "import sys; sys.exit(1)")
+    misconfigured = _child("misconfigured", f"import sys; sys.exit({CONFIG_ERROR_EXIT})")
+    sleeper = _child("sleeper", "import time; time.sleep(60)")
+    sup = Supervisor([crasher, misconfigured, sleeper])
+    started = time.monotonic()
+    sup.run(duration_s=4.0)
+    assert time.monotonic() - started < 8.0
+    # backoff 0.5, 1, 2 s: three restarts fit in 4 s, a fourth does not
+    assert 2 <= crasher.restarts <= 3
+    assert crasher.exit_codes[:2] == [1, 1]
+    assert misconfigured.given_up and misconfigured.restarts == 0
+    assert sleeper.restarts == 0
+    assert sleeper.process.returncode is not None  # stopped by stop_all
+
+
+def test_supervisor_kills_a_child_that_ignores_sigterm():
+    stubborn = _child(
+        "stubborn", "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+        "print('ready', flush=True); time.sleep(60)",
+    )
+    sup = Supervisor([stubborn])
+    sup.start_all()
+    time.sleep(0.5)
+    started = time.monotonic()
+    sup.stop_all(grace_s=0.5)
+    assert time.monotonic() - started < 2.0
+    assert stubborn.process.returncode is not None
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "orchestration.cli", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_help_describes_what_exists():
+    out = _cli("--help").stdout
+    for command in ("sim", "run", "up", "router", "units"):
+        assert command in out
+    run_help = _cli("run", "--help").stdout
+    for name in SERVICES:
+        assert name in run_help
+    assert "--set" in _cli("run", "plant", "--help").stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("run", "imu"), "not built yet"),
+        (("run", "teleport"), "no service named 'teleport'"),
+        (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),
+        (("run", "plant", "--set", "waveform=triangle"), "expected one of 'sine', 'square'"),
+        (("up", "pi-high"), "not built yet"),
+        (("units", "nowhere"), "no such host"),
+    ],
+)
+def test_user_errors_are_one_line_without_traceback(args, words):
+    result = _cli(*args)
+    assert result.returncode == 2
+    assert words in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_units_command_prints_units(capsys):
+    assert cli_main(["units", "sim"]) == 0
+    out = capsys.readouterr().out
+    assert "softfuse-router.service" in out and "softfuse-plant.service" in out
