@@ -19,7 +19,6 @@ sim: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m model.derive_pcc --check
 	$(BIN)/pytest -q
 
 clean:

@@ -55,6 +55,7 @@ Q_SERIES = {"inertia_shape": 1.0, "inertia_shape_dq": 1.0, "inertia_shape_dq2": 
 Q_SERIES_DEFAULT = 0.5
 #: truncation error of each series at its threshold, relative to the value there
 SERIES_TOLERANCE = 1e-17
+MAX_SERIES_ORDER = 34
 #: the five terms the dynamics need, generated together (one branch, shared sin/cos) for speed
 JOINT_TERMS = (
     "inertia_shape", "inertia_shape_dq", "inertia_shape_dq2", "gravity_shape", "gravity_shape_dq"
@@ -153,15 +154,16 @@ def _code(expr: sp.Expr) -> str:
 
 
 def _series(expr: sp.Expr, q: sp.Symbol, q_max: float) -> sp.Expr:
-    """The shortest Taylor polynomial whose next term at q_max is below SERIES_TOLERANCE."""
+    """The shortest Taylor polynomial whose next terms at q_max are below SERIES_TOLERANCE."""
     value = abs(float(expr.subs(q, q_max)))
-    order = 4
-    while True:
-        poly = sp.series(expr, q, 0, order + 2).removeO()
-        nxt = sp.series(expr, q, 0, order + 4).removeO() - poly
-        if abs(float(nxt.subs(q, q_max))) < SERIES_TOLERANCE * value:
-            return sp.horner(sp.expand(poly), wrt=q)
-        order += 2
+    full = sp.expand(sp.series(expr, q, 0, MAX_SERIES_ORDER).removeO())
+    coeffs = [full.coeff(q, n) for n in range(MAX_SERIES_ORDER)]
+    for order in range(2, MAX_SERIES_ORDER - 2):
+        rest = sum(abs(float(c)) * q_max**n for n, c in enumerate(coeffs) if n >= order)
+        if rest < SERIES_TOLERANCE * value:
+            poly = sum(c * q**n for n, c in enumerate(coeffs[:order]))
+            return sp.horner(poly, wrt=q)
+    raise ValueError(f"no series of order < {MAX_SERIES_ORDER} reaches the tolerance at {q_max}")
 
 
 def render() -> str:

@@ -141,3 +141,38 @@ def test_units_command_prints_units(capsys):
     assert cli_main(["units", "sim"]) == 0
     out = capsys.readouterr().out
     assert "softfuse-router.service" in out and "softfuse-plant.service" in out
+
+
+def test_up_starts_router_and_services_and_stops_them_on_sigterm(tmp_path):
+    import signal
+    import threading
+
+    from conftest import free_port
+    from orchestration.supervisor import wait_for_tcp
+
+    port = free_port()
+    path = tmp_path / "hosts.toml"
+    path.write_text(
+        f'robot = "uptest"\n[hosts.box]\nrouter = ["tcp/127.0.0.1:{port}"]\n'
+        'services = ["monitor", "plant"]\n'
+        f'zenoh = {{ mode = "client", connect = ["tcp/127.0.0.1:{port}"] }}\n'
+        "[hosts.box.params.monitor]\nreport_s = 0.0\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-m", "orchestration.cli", "up", "box",
+                             "--hosts", str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for_tcp(f"tcp/127.0.0.1:{port}", 10.0, threading.Event())
+        time.sleep(2.0)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        out = proc.stdout.read()
+        assert "started monitor" in out and "started plant" in out and "started router" in out
+        assert "Traceback" not in out
+        # the router went down with it
+        assert not wait_for_tcp(f"tcp/127.0.0.1:{port}", 0.5, threading.Event())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

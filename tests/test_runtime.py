@@ -7,8 +7,8 @@ import time
 
 import pytest
 import zenoh
-from conftest import peer
 
+from conftest import peer
 from schemas import Health, SimTruth, encode, keys
 from services.runtime import ConfigError, MessageStats, Node, RateLoop, load_config, open_session
 from services.runtime.config import load_params, parse_assignment
