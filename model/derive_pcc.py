@@ -56,10 +56,17 @@ Q_SERIES_DEFAULT = 0.5
 #: truncation error of each series at its threshold, relative to the value there
 SERIES_TOLERANCE = 1e-17
 MAX_SERIES_ORDER = 34
-#: the five terms the dynamics need, generated together (one branch, shared sin/cos) for speed
-JOINT_TERMS = (
-    "inertia_shape", "inertia_shape_dq", "inertia_shape_dq2", "gravity_shape", "gravity_shape_dq"
-)
+#: terms generated together (one branch, shared sin/cos) for speed: name -> members
+COMBINED = {
+    # the Jacobians of eq 3.11-3.15
+    "joint_terms": (
+        "inertia_shape", "inertia_shape_dq", "inertia_shape_dq2", "gravity_shape",
+        "gravity_shape_dq",
+    ),
+    # the right-hand side of eq 3.9 alone (the simulated plant)
+    "dynamics_terms": ("inertia_shape", "inertia_shape_dq", "gravity_shape"),
+}
+JOINT_TERMS = COMBINED["joint_terms"]
 
 OUTPUT = Path(__file__).with_name("pcc_generated.py")
 
@@ -166,6 +173,26 @@ def _series(expr: sp.Expr, q: sp.Symbol, q_max: float) -> sp.Expr:
     raise ValueError(f"no series of order < {MAX_SERIES_ORDER} reaches the tolerance at {q_max}")
 
 
+def _combined(name: str, members: tuple[str, ...], exprs: dict, q: sp.Symbol) -> list[str]:
+    """One function returning several terms: one branch, common subexpressions shared."""
+    q_max = max(Q_SERIES.get(n, Q_SERIES_DEFAULT) for n in members)
+    q2 = sp.Symbol("q2")
+    series = [_series(exprs[n], q, q_max) for n in members]
+    series = [sp.horner(sp.expand(e), wrt=q).subs(q**2, q2) for e in series]
+    closed_subs, closed = sp.cse([exprs[n] for n in members], optimizations="basic")
+    lines = [
+        "",
+        f"def {name}(q):",
+        f'    """({", ".join(members)}) at q, computed together."""',
+        f"    if -{q_max!r} < q < {q_max!r}:",
+        "        q2 = q * q",
+        f"        return ({', '.join(_code(e) for e in series)})",
+    ]
+    lines += [f"    {_code(sym)} = {_code(val)}" for sym, val in closed_subs]
+    lines += [f"    return ({', '.join(_code(e) for e in closed)})", ""]
+    return lines
+
+
 def render() -> str:
     """The text of the generated module."""
     q = sp.Symbol("q", real=True)
@@ -197,22 +224,8 @@ def render() -> str:
             f"    return {_code(expr)}",
             "",
         ]
-    # all five dynamics terms at once: one branch, common subexpressions shared
-    q_max = max(Q_SERIES.get(n, Q_SERIES_DEFAULT) for n in JOINT_TERMS)
-    q2 = sp.Symbol("q2")
-    series = [_series(exprs[n], q, q_max) for n in JOINT_TERMS]
-    series = [sp.horner(sp.expand(e), wrt=q).subs(q**2, q2) for e in series]
-    closed_subs, closed = sp.cse([exprs[n] for n in JOINT_TERMS], optimizations="basic")
-    lines += [
-        "",
-        "def joint_terms(q):",
-        '    """(inertia_shape, _dq, _dq2, gravity_shape, _dq) at q, computed together."""',
-        f"    if -{q_max!r} < q < {q_max!r}:",
-        "        q2 = q * q",
-        f"        return ({', '.join(_code(e) for e in series)})",
-    ]
-    lines += [f"    {_code(sym)} = {_code(val)}" for sym, val in closed_subs]
-    lines += [f"    return ({', '.join(_code(e) for e in closed)})", ""]
+    for combined, members in COMBINED.items():
+        lines += _combined(combined, members, exprs, q)
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -90,7 +90,20 @@ def dynamics(x: Vec2, u_pa: Vec3, p: JointParameters) -> Vec2:
     (2,) tuple
         (q_dot [rad/s], q_ddot [rad/s^2]).
     """
-    return jacobians(x, u_pa, p)[0]
+    q, qd = x
+    s_m, s_mq, s_g = gen.dynamics_terms(q)
+    ml2 = p.mass_kg * p.length_m * p.length_m
+    r1, r2, r3 = BENDING_ROW
+    tau = p.alpha_nm_per_pa * (r1 * u_pa[0] + r2 * u_pa[1] + r3 * u_pa[2])  # eq 3.2-3.3
+    # eq 3.9: q_ddot = M^-1 (-C q_dot - G - K q - D q_dot + alpha R(phi) p), C = M' q_dot / 2
+    net = (
+        -0.5 * ml2 * s_mq * qd * qd
+        - p.mass_kg * p.gravity_mps2 * p.length_m * s_g
+        - p.stiffness_nm_per_rad * q
+        - p.damping_nms_per_rad * qd
+        + tau
+    )
+    return (qd, net / (0.25 * p.izz_kgm2 + ml2 * s_m))
 
 
 def jacobians(x: Vec2, u_pa: Vec3, p: JointParameters) -> tuple[Vec2, Mat2, Vec3]:

@@ -8,10 +8,11 @@ from collections.abc import Callable
 SERVICES: dict[str, str] = {
     "plant": "sim.plant_service",
     "monitor": "services.monitor.service",
+    "fusion": "services.fusion.service",
 }
 
 #: services of DESIGN.md that later issues build; named so the error can say so
-PLANNED = ("imu", "wire", "mocap", "fusion", "lqg", "valves", "log")
+PLANNED = ("imu", "wire", "mocap", "lqg", "valves", "log")
 
 
 class UnknownService(LookupError):

@@ -49,6 +49,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
 
     p = sub.add_parser(
+        "eval", help="accuracy tables on simulated time (deterministic per seed)",
+        description="Plant, sensors, angle math and estimators in one process on simulated "
+        "time: RMSE of every estimator and every single sensor against truth and mocap "
+        "(thesis table 4.1). `sweep` covers the scenario file's sweep and writes a PNG like "
+        "fig 4.8.",
+    )
+    p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                   help="scenario names, `all` (default) or `sweep`")
+    p.add_argument("--scenarios", dest="scenarios_file", metavar="FILE",
+                   help="scenario file (default: the packaged copy of the benchmark)")
+    p.add_argument("--estimator", action="append", metavar="NAME",
+                   help="rekf, ekf, ukf, kf (repeatable; default all four)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--png", metavar="FILE", help="where `sweep` writes its figure")
+    p.add_argument("--jobs", type=int, metavar="N", help="parallel scenarios (default: cores)")
+
+    p = sub.add_parser("bench", help="time one fusion step of each estimator, and eval's speed")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser(
         "run", help="run one service in the foreground", description=_run_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -129,6 +149,15 @@ def main(argv: list[str] | None = None) -> int:
             from orchestration.sim_command import run_sim
 
             return run_sim(args.duration, args.json, args.hosts)
+        if args.command == "eval":
+            from orchestration.eval_command import run_eval
+
+            return run_eval(args.scenarios, args.scenarios_file, args.estimator, args.json,
+                            args.png, args.jobs)
+        if args.command == "bench":
+            from orchestration.bench_command import run_bench
+
+            return run_bench(args.json)
         if args.command == "up":
             return _up(args.host, args.hosts)
         if args.command == "units":

@@ -35,11 +35,15 @@ class PneumaticLag(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
 
     def advance(self, pressure_pa: Vec3, command_pa: Vec3, dt_s: float) -> Vec3:
         """Exact first-order step of each chamber toward its set point over dt_s."""
-        out = []
-        for p, c in zip(pressure_pa, command_pa, strict=True):
-            tau = self.inflate_tau_s if c > p else self.deflate_tau_s
-            out.append(c + (p - c) * math.exp(-dt_s / tau))
-        return (out[0], out[1], out[2])
+        up = math.exp(-dt_s / self.inflate_tau_s)
+        down = math.exp(-dt_s / self.deflate_tau_s)
+        p1, p2, p3 = pressure_pa
+        c1, c2, c3 = command_pa
+        return (
+            c1 + (p1 - c1) * (up if c1 > p1 else down),
+            c2 + (p2 - c2) * (up if c2 > p2 else down),
+            c3 + (p3 - c3) * (up if c3 > p3 else down),
+        )
 
 
 class Plant:
@@ -66,8 +70,12 @@ class Plant:
         self.x: Vec2 = (0.0, 0.0)
         self.pressure_pa: Vec3 = (0.0, 0.0, 0.0)
         self.command_pa: Vec3 = (0.0, 0.0, 0.0)
-        self.qdd_rps2 = 0.0
         self.t_s = 0.0
+
+    @property
+    def qdd_rps2(self) -> float:
+        """True angular acceleration now (eq 3.9 at the current state and chamber pressures)."""
+        return dynamics(self.x, self.pressure_pa, self.joint)[1]
 
     def advance(self, duration_s: float, command_pa: Vec3) -> None:
         """Hold ``command_pa`` for ``duration_s`` (whole substeps plus one shorter remainder)."""
@@ -93,5 +101,4 @@ class Plant:
             x[1] + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
         )
         self.pressure_pa = u1
-        self.qdd_rps2 = dynamics(self.x, u1, p)[1]
         self.t_s += h

@@ -1,1 +1,1 @@
-"""fusion: the REKF and its peers -> state/estimate. Not yet built (estimation issue)."""
+"""fusion: the REKF and its peers (KF, EKF, UKF) over aligned sensor streams -> state/estimate."""

@@ -1,0 +1,114 @@
+"""``softfuse bench``: how long one fusion step takes, and how fast ``eval`` runs.
+
+A benchmark, not a timed test: it measures on this machine and reports; nothing asserts on it.
+One fusion step is a predict plus an update with three measurements (accelerometer angle,
+gyro rate, wire angle) of each estimator on the same PCC model, and of filterpy's
+ExtendedKalmanFilter given that same model (its ``predict`` is linear, so the PCC step is
+supplied by overriding ``predict_x`` and ``F``, as DESIGN.md's pitfalls say).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from model.discretize import step
+from model.parameters import NOMINAL, PSI_TO_PA
+from services.fusion.core import FusionSettings
+from services.fusion.estimators import ANGLE, ESTIMATORS, RATE, REKF, Row
+from sim.scenario import load_scenarios
+
+U = (0.0, 0.0, 20.0 * PSI_TO_PA)
+DT = 0.01
+
+
+def _rows(k: int) -> list[Row]:
+    wobble = 1e-3 * ((k * 7919) % 13 - 6)
+    return [
+        Row("accel", 0.30 + wobble, ANGLE, 0.02**2),
+        Row("gyro_rate", 0.05 - wobble, RATE, 0.003**2),
+        Row("wire", 0.30 - wobble, ANGLE, 0.05**2),
+    ]
+
+
+def _median_us(fn, n: int) -> float:
+    samples = []
+    for k in range(n):
+        t0 = time.perf_counter_ns()
+        fn(k)
+        samples.append(time.perf_counter_ns() - t0)
+    return statistics.median(samples) / 1000.0
+
+
+class PccFilterpyEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the PCC model's nonlinear prediction."""
+
+    def predict_x(self, u=0):  # noqa: ANN001 - filterpy's signature
+        x_next, f_mat, _ = step((float(self.x[0, 0]), float(self.x[1, 0])), U, DT, NOMINAL)
+        self.F = np.array(f_mat)
+        self.x = np.array([[x_next[0]], [x_next[1]]])
+
+
+def bench_steps(n: int = 20000) -> dict[str, float]:
+    settings = FusionSettings()
+    out = {}
+    rows = [_rows(k) for k in range(64)]
+    for name in ("rekf", "ekf", "ukf"):
+        cls = ESTIMATORS[name]
+        if cls is REKF:
+            est = cls(tuning=settings.tuning, rekf=settings.rekf)
+        else:
+            est = cls(tuning=settings.tuning)
+
+        def one(k: int, est=est) -> None:
+            r = rows[k % 64]
+            est.predict(U, DT, r)
+            est.update(r)
+
+        out[name] = _median_us(one, n)
+    fp = PccFilterpyEKF(dim_x=2, dim_z=3)
+    fp.x = np.array([[0.3], [0.0]])
+    fp.P = np.diag([1e-3, 1e-2])
+    fp.Q = np.array([[1e-8, 5e-7], [5e-7, 1e-4]])
+    fp.R = np.diag([0.02**2, 0.003**2, 0.05**2])
+    h = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+    zs = [np.array([[r[0].z], [r[1].z], [r[2].z]]) for r in rows]
+
+    def one_fp(k: int) -> None:
+        fp.predict()
+        fp.update(zs[k % 64], lambda _x: h, lambda x: h @ x)
+
+    out["filterpy_ekf"] = _median_us(one_fp, max(n // 4, 1000))
+    return out
+
+
+def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",)) -> float:
+    from orchestration.evaluation import evaluate
+
+    scenario = load_scenarios()[name]
+    t0 = time.perf_counter()
+    evaluate(scenario, list(estimators), FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz))
+    return scenario.duration_s / (time.perf_counter() - t0)
+
+
+def run_bench(as_json: bool) -> int:
+    steps = bench_steps()
+    speed = bench_eval()
+    speed_all = bench_eval(estimators=("rekf", "ekf", "ukf", "kf"))
+    if as_json:
+        print(json.dumps({"fusion_step_us": {k: round(v, 2) for k, v in steps.items()},
+                          "eval_speed_x_realtime": round(speed, 1),
+                          "eval_speed_x_realtime_all_estimators": round(speed_all, 1)}))
+        return 0
+    print("one fusion step (predict + update with 3 measurements), median:")
+    for name, us in steps.items():
+        print(f"  {name:13s} {us:7.2f} us")
+    ratio = steps["filterpy_ekf"] / steps["rekf"]
+    print(f"  rekf is {ratio:.1f}x faster than filterpy's EKF on the same model")
+    print(f"eval of a 60 s scenario: {speed:.0f}x real time (rekf), "
+          f"{speed_all:.0f}x with all four estimators")
+    return 0

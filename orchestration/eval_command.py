@@ -1,0 +1,161 @@
+"""``softfuse eval``: accuracy tables on simulated time (thesis table 4.1 and fig 4.8)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+
+from orchestration.evaluation import SENSOR_NAMES, ClosedLoopNotAvailable, evaluate
+from services.fusion.core import FusionSettings
+from services.fusion.estimators import ESTIMATORS
+from sim.scenario import Scenario, load_scenarios, sweep_names
+
+DEFAULT_ESTIMATORS = ["rekf", "ekf", "ukf", "kf"]
+
+
+def _one(job: tuple[Scenario, list[str]]) -> dict:
+    scenario, estimators = job
+    settings = FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
+    result = evaluate(scenario, estimators, settings)
+    out = result.as_json()
+    out["max_error_deg"] = result.max_error_deg
+    out["wire_rejected_after_s"] = result.wire_rejected_after_s
+    return out
+
+
+def _progress(done: int, total: int, name: str) -> None:
+    width = 30
+    filled = int(width * done / total)
+    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {name[:40]:40s}")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def _table(rows: list[dict], estimators: list[str], key: str, title: str) -> str:
+    cols = estimators + list(SENSOR_NAMES)
+    width = max([len(r["name"]) for r in rows] + [8])
+    lines = [title, f"{'scenario':{width}s} " + " ".join(f"{c:>7s}" for c in cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r[key].get(c, math.nan)
+            cells.append(f"{v:7.3f}")
+        flag = "  DIVERGED: " + ",".join(r["diverged"]) if r["diverged"] else ""
+        lines.append(f"{r['name']:{width}s} " + " ".join(cells) + flag)
+    return "\n".join(lines)
+
+
+def sweep_png(rows: list[dict], sweep: str, estimator: str, path: str) -> None:
+    """RMSE over amplitude x frequency (thesis fig 4.8), one cell per sweep combination."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    def parse(name: str) -> dict[str, float]:
+        inner = name[len(sweep) + 1 : -1]
+        return {k: float(v) for k, v in (part.split("=") for part in inner.split(","))}
+
+    cells = [(parse(r["name"]), r["rmse_deg"][estimator]) for r in rows]
+    amps = sorted({c["amplitude_psi"] for c, _ in cells})
+    freqs = sorted({c["frequency_hz"] for c, _ in cells})
+    grid = np.full((len(amps), len(freqs)), np.nan)
+    for c, v in cells:
+        grid[amps.index(c["amplitude_psi"]), freqs.index(c["frequency_hz"])] = v
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    im = ax.imshow(grid, origin="lower", cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(freqs)), [f"{f:g}" for f in freqs])
+    ax.set_yticks(range(len(amps)), [f"{a:g}" for a in amps])
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("pressure amplitude [psi]")
+    ax.set_title(f"{estimator.upper()} RMSE against truth [deg], sweep '{sweep}'")
+    for i in range(len(amps)):
+        for j in range(len(freqs)):
+            ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", color="w", fontsize=9)
+    fig.colorbar(im, ax=ax, label="RMSE [deg]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_eval(
+    names: list[str], scenarios_file: str | None, estimators: list[str] | None, as_json: bool,
+    png: str | None = None, jobs: int | None = None,
+) -> int:
+    scenarios = load_scenarios(scenarios_file)
+    estimators = estimators or DEFAULT_ESTIMATORS
+    for e in estimators:
+        if e not in ESTIMATORS:
+            print(f"softfuse eval: no estimator {e!r} (known: {', '.join(ESTIMATORS)})",
+                  file=sys.stderr)
+            return 2
+    names = names or ["all"]
+    selected: list[str] = []
+    sweep_selected: str | None = None
+    for name in names:
+        if name == "all":
+            selected += [n for n in scenarios if "[" not in n]
+        elif name == "sweep" or name.startswith("sweep:"):
+            sweeps = sorted({n.split("[")[0] for n in scenarios if "[" in n})
+            sweep_selected = name.split(":", 1)[1] if ":" in name else sweeps[0]
+            selected += sweep_names(scenarios, sweep_selected)
+        elif name in scenarios:
+            selected.append(name)
+        else:
+            known = ", ".join(n for n in scenarios if "[" not in n)
+            print(f"softfuse eval: no scenario {name!r} (known: {known}, all, sweep)",
+                  file=sys.stderr)
+            return 2
+    skipped = []
+    runnable = []
+    for name in selected:
+        if scenarios[name].input != "pressure":
+            skipped.append({"name": name, "reason": "closed loop: waits for the control issue"})
+        else:
+            runnable.append(name)
+    rows: list[dict] = []
+    jobs = jobs or min(len(runnable), os.cpu_count() or 1) or 1
+    show = len(runnable) > 1 and sys.stderr.isatty()
+    work = [(scenarios[n], estimators) for n in runnable]
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for i, row in enumerate(pool.map(_one, work), 1):
+                rows.append(row)
+                if show:
+                    _progress(i, len(work), row["name"])
+    else:
+        for i, job in enumerate(work, 1):
+            try:
+                rows.append(_one(job))
+            except ClosedLoopNotAvailable as exc:
+                skipped.append({"name": job[0].name, "reason": str(exc)})
+            if show:
+                _progress(i, len(work), job[0].name)
+    if sweep_selected is not None:
+        sweep_rows = [r for r in rows if r["name"].startswith(f"{sweep_selected}[")]
+        png = png or f"sweep_{sweep_selected}.png"
+        sweep_png(sweep_rows, sweep_selected, estimators[0], png)
+    if as_json:
+        out = {"scenarios": [{k: r[k] for k in ("name", "rmse_deg", "rmse_mocap_deg",
+                                                  "diverged")} for r in rows]}
+        if skipped:
+            out["skipped"] = skipped
+        print(json.dumps(out))
+        return 0
+    print(_table(rows, estimators, "rmse_deg", "RMSE against truth [deg]"))
+    print()
+    print(_table(rows, estimators, "rmse_mocap_deg", "RMSE against simulated mocap [deg]"))
+    for r in rows:
+        if r["wire_rejected_after_s"] is not None:
+            print(f"{r['name']}: stuck wire rejected {r['wire_rejected_after_s']:.2f} s "
+                  "after it froze")
+    for s in skipped:
+        print(f"{s['name']}: skipped ({s['reason']})")
+    if sweep_selected is not None:
+        print(f"wrote {png}")
+    return 0

@@ -1,0 +1,194 @@
+"""Offline evaluation: plant, sensors, angle math and estimators in one process, simulated time.
+
+The same model, sensor models, angle trackers, alignment and estimators as the distributed
+system, run deterministically per seed and much faster than real time (``softfuse eval``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model.parameters import NOMINAL, PSI_TO_PA
+from services.fusion.core import FusionCore, FusionSettings
+from services.imu.angles import ImuAngleTracker
+from services.wire.angle import WireAngleTracker
+from sim.plant import Plant, PneumaticLag
+from sim.scenario import Scenario
+from sim.sensors import SensorSuite, TrueState
+from sim.waveforms import pressure_waveform_pa
+
+SENSOR_NAMES = ("accel", "gyro", "wire")
+DIVERGED_DEG = 10.0
+
+
+class ClosedLoopNotAvailable(RuntimeError):
+    """Closed-loop scenarios need the controller (the control issue)."""
+
+
+@dataclass
+class ScenarioResult:
+    name: str
+    rmse_deg: dict[str, float]
+    rmse_mocap_deg: dict[str, float]
+    max_error_deg: dict[str, float]
+    diverged: list[str]
+    series: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    rejected: dict[str, int] = field(default_factory=dict)
+    wire_rejected_after_s: float | None = None
+
+    def as_json(self) -> dict:
+        return {
+            "name": self.name,
+            "rmse_deg": self.rmse_deg,
+            "rmse_mocap_deg": self.rmse_mocap_deg,
+            "diverged": self.diverged,
+        }
+
+
+def _rmse_deg(t: np.ndarray, values: np.ndarray, ref_t: np.ndarray, ref: np.ndarray,
+              lo: float, hi: float) -> tuple[float, float]:
+    mask = (t >= lo) & (t <= hi) & (t >= ref_t[0]) & (t <= ref_t[-1])
+    err = values[mask] - np.interp(t[mask], ref_t, ref)
+    if err.size == 0:
+        return math.nan, math.nan
+    return math.degrees(math.sqrt(float(np.mean(err * err)))), math.degrees(
+        float(np.max(np.abs(err)))
+    )
+
+
+def evaluate(
+    scenario: Scenario,
+    estimators: list[str],
+    settings: FusionSettings | None = None,
+    keep_series: bool = False,
+) -> ScenarioResult:
+    """Simulate ``scenario`` once and run every estimator on the same sensor streams."""
+    if scenario.input != "pressure":
+        raise ClosedLoopNotAvailable(
+            f"{scenario.name}: closed-loop (input = \"angle\") scenarios need the LQG "
+            "controller, which the control issue adds"
+        )
+    settings = settings or FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
+    truth = scenario.truth
+    joint_true = NOMINAL.scaled(
+        stiffness=truth.stiffness_scale, damping=truth.damping_scale, alpha=truth.alpha_scale
+    )
+    plant = Plant(joint_true, PneumaticLag(inflate_tau_s=truth.inflate_tau_s,
+                                           deflate_tau_s=truth.deflate_tau_s))
+    suite = SensorSuite(scenario, joint_true)
+    imu_angles = ImuAngleTracker()
+    wire_angle = WireAngleTracker(scenario.wire.radial_distance_m)
+    core = FusionCore(settings=settings, joint=NOMINAL, estimator_names=estimators)
+    amplitude_pa = min(scenario.amplitude_psi, scenario.p_max_psi) * PSI_TO_PA
+
+    # every event, in time order: (true time, priority, kind, index)
+    events: list[tuple[float, int, str, int]] = []
+    for priority, (kind, model) in enumerate(suite.models().items()):
+        events += [(model.stream.time_s(k), priority, kind, k) for k in range(model.stream.count)]
+    tick_period = 1.0 / scenario.fusion_rate_hz
+    n_ticks = int(math.floor(scenario.duration_s / tick_period)) + 1
+    events += [(m * tick_period, 9, "tick", m) for m in range(n_ticks)]
+    events.sort()
+
+    truth_t: list[float] = [0.0]
+    truth_q: list[float] = [0.0]
+    est_t: list[float] = []
+    est_q: dict[str, list[float]] = {name: [] for name in estimators}
+    sensor_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+    sensor_true_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+    sensor_v: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+    mocap_t: list[float] = []
+    mocap_v: list[float] = []
+    wire_rejections: list[float] = []
+
+    def advance_to(t_s: float) -> None:
+        while plant.t_s < t_s - 1e-12:
+            h = min(plant.substep_s, t_s - plant.t_s)
+            command = pressure_waveform_pa(plant.t_s, scenario.waveform, amplitude_pa,
+                                           scenario.frequency_hz, scenario.rest_s)
+            plant.advance(h, (0.0, 0.0, command))
+
+    for t_s, _, kind, k in events:
+        if t_s > scenario.duration_s:
+            break
+        advance_to(t_s)
+        if truth_t[-1] < t_s:
+            truth_t.append(t_s)
+            truth_q.append(plant.x[0])
+        state = TrueState(t_s, plant.x[0], plant.x[1], plant.qdd_rps2, plant.pressure_pa)
+        if kind == "imu":
+            r = suite.imu.read(k, state)
+            if r is None:
+                continue
+            a = imu_angles.update(r.t_stamp_s, r.accel_base_mps2, r.gyro_base_rps,
+                                  r.accel_tip_mps2, r.gyro_tip_rps)
+            core.add_imu(r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps)
+            for name, value in (("accel", a.theta_accel_rad), ("gyro", a.theta_gyro_rad)):
+                sensor_t[name].append(r.t_stamp_s)
+                sensor_true_t[name].append(t_s)
+                sensor_v[name].append(value)
+        elif kind == "wire":
+            r = suite.wire.read(k, state)
+            if r is None:
+                continue
+            theta = wire_angle.update(r.t_stamp_s, r.l1_m, r.l2_m)
+            core.add_wire(r.t_stamp_s, theta)
+            sensor_t["wire"].append(r.t_stamp_s)
+            sensor_true_t["wire"].append(t_s)
+            sensor_v["wire"].append(theta)
+        elif kind == "pressure":
+            r = suite.pressure.read(k, state)
+            if r is not None:
+                core.add_pressure(r.t_stamp_s, r.pressure_pa)
+        elif kind == "mocap":
+            r = suite.mocap.read(k, state)
+            if r is not None:
+                mocap_t.append(r.t_stamp_s)
+                mocap_v.append(r.value)
+        else:  # fusion tick on pi-high's clock
+            t_est = t_s - settings.lag_s
+            results = core.tick(t_est)
+            if not results:
+                continue
+            est_t.append(t_est)
+            for name, res in results.items():
+                est_q[name].append(res.x[0])
+            wire_row = results[core.primary].rows.get("wire")
+            if wire_row is not None and wire_row.status == "rejected":
+                wire_rejections.append(t_est)
+
+    lo, hi = scenario.settle_s, scenario.duration_s
+    tt, tq = np.array(truth_t), np.array(truth_q)
+    mt, mq = np.array(mocap_t), np.array(mocap_v)
+    et = np.array(est_t)
+    rmse, rmse_mocap, max_err, series = {}, {}, {}, {"truth": (tt, tq), "mocap": (mt, mq)}
+    for name in estimators:
+        values = np.array(est_q[name])
+        rmse[name], max_err[name] = _rmse_deg(et, values, tt, tq, lo, hi)
+        rmse_mocap[name], _ = _rmse_deg(et, values, mt, mq, lo, hi)
+        series[name] = (et, values)
+    for name in SENSOR_NAMES:
+        values = np.array(sensor_v[name])
+        rmse[name], max_err[name] = _rmse_deg(np.array(sensor_true_t[name]), values, tt, tq,
+                                              lo, hi)
+        rmse_mocap[name], _ = _rmse_deg(np.array(sensor_t[name]), values, mt, mq, lo, hi)
+        series[name] = (np.array(sensor_t[name]), values)
+    diverged = [n for n in estimators if not max_err[n] <= DIVERGED_DEG]
+    wire_after = None
+    for fault in scenario.faults:
+        if fault.sensor == "wire" and fault.kind == "stuck":
+            after = [t for t in wire_rejections if t >= fault.from_s]
+            wire_after = (after[0] - fault.from_s) if after else None
+    return ScenarioResult(
+        name=scenario.name,
+        rmse_deg=rmse,
+        rmse_mocap_deg=rmse_mocap,
+        max_error_deg=max_err,
+        diverged=diverged,
+        series=series if keep_series else {},
+        rejected=dict(core.rejected_counts),
+        wire_rejected_after_s=wire_after,
+    )

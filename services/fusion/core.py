@@ -1,0 +1,232 @@
+"""The fusion logic shared by the fusion service and ``softfuse eval``: no Zenoh inside.
+
+Samples go into per-channel buffers (alignment.Channel); ``tick(t_est_s)`` advances every
+estimator from the previous estimation time to ``t_est_s`` in sub-steps of at most
+``max_substep_s``, each with the input held from the pressure channel and the measurement rows
+interpolated at the sub-step's end. A slow tick (the thesis's 8 Hz) therefore still uses every
+sample that arrived since the last one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import msgspec
+
+from model.parameters import NOMINAL, JointParameters
+from services.fusion.alignment import Channel
+from services.fusion.estimators import (
+    ANGLE,
+    ESTIMATORS,
+    RATE,
+    REKF,
+    Estimator,
+    FilterTuning,
+    RekfTuning,
+    Row,
+    RowResult,
+)
+
+CHI2_1DOF_999 = 10.828  # 99.9 % of a chi-square with one degree of freedom
+
+
+class SensorSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """How one measurement row is used.
+
+    Attributes
+    ----------
+    use : bool
+        Fuse this row at all.
+    std : float
+        Measurement standard deviation: rad for angle rows, rad/s for rate rows.
+    gate_nis : float
+        Reject the row when its NIS exceeds this (inf: never).
+    max_gap_s : float
+        Largest gap between two samples that may be interpolated across.
+    """
+
+    use: bool = True
+    std: float
+    gate_nis: float = CHI2_1DOF_999
+    max_gap_s: float = 0.05
+    frozen_s: float = 0.25  # reject while the reading has repeated exactly for this long
+
+
+def _default_sensors() -> dict[str, SensorSettings]:
+    return {
+        "accel": SensorSettings(std=0.02),
+        "gyro": SensorSettings(use=False, std=0.02),
+        "gyro_rate": SensorSettings(std=0.01, gate_nis=math.inf),
+        "wire": SensorSettings(std=0.01),
+    }
+
+
+class FusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Everything the fusion needs to know; the fusion service's [params]."""
+
+    estimator: Literal["rekf", "ekf", "ukf", "kf"] = "rekf"
+    fusion_rate_hz: float = 100.0
+    lag_s: float = 0.03  # estimate at now - lag, so that every channel brackets t
+    max_substep_s: float = 0.01
+    tuning: FilterTuning = msgspec.field(default_factory=FilterTuning)
+    rekf: RekfTuning = msgspec.field(default_factory=RekfTuning)
+    sensors: dict[str, SensorSettings] = msgspec.field(default_factory=_default_sensors)
+    pressure_max_gap_s: float = 0.2
+
+
+#: measurement rows: name -> (channel, component, state index it measures)
+ROWS = {
+    "accel": ("imu", 0, ANGLE),
+    "gyro": ("imu", 1, ANGLE),
+    "gyro_rate": ("imu", 2, RATE),
+    "wire": ("wire", 0, ANGLE),
+}
+
+
+@dataclass
+class TickResult:
+    """One estimator's output at one tick."""
+
+    t_s: float
+    x: list[float]
+    P: list[list[float]]
+    rows: dict[str, RowResult]
+    t_newest_sample_s: float
+
+
+@dataclass
+class FusionCore:
+    """Buffers plus one or more estimators run on the same aligned data."""
+
+    settings: FusionSettings = field(default_factory=FusionSettings)
+    joint: JointParameters = NOMINAL
+    estimator_names: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        names = self.estimator_names or [self.settings.estimator]
+        self.estimators: dict[str, Estimator] = {}
+        for name in names:
+            cls = ESTIMATORS[name]
+            if cls is REKF:
+                est = cls(joint=self.joint, tuning=self.settings.tuning, rekf=self.settings.rekf)
+            else:
+                est = cls(joint=self.joint, tuning=self.settings.tuning)
+            self.estimators[name] = est
+        gap = {
+            "imu": min(self.settings.sensors[r].max_gap_s for r in ("accel", "gyro", "gyro_rate")),
+            "wire": self.settings.sensors["wire"].max_gap_s,
+        }
+        self.channels = {
+            "imu": Channel("imu", gap["imu"]),
+            "wire": Channel("wire", gap["wire"]),
+            "pressure": Channel("pressure", self.settings.pressure_max_gap_s),
+        }
+        self.t_s: float | None = None  # the time the estimates refer to
+        self.rejected_counts: dict[str, int] = {name: 0 for name in ROWS}
+        self.missing_input = 0
+
+    # ---- input -----------------------------------------------------------------------------
+
+    def add_imu(self, t_s: float, theta_accel: float, theta_gyro: float, omega: float) -> None:
+        self.channels["imu"].add(t_s, (theta_accel, theta_gyro, omega), self._done())
+
+    def add_wire(self, t_s: float, theta_wire: float) -> None:
+        self.channels["wire"].add(t_s, (theta_wire,), self._done())
+
+    def add_pressure(self, t_s: float, pressure_pa: tuple[float, float, float]) -> None:
+        self.channels["pressure"].add(t_s, pressure_pa, self._done())
+
+    def _done(self) -> float:
+        return -math.inf if self.t_s is None else self.t_s
+
+    # ---- estimation ------------------------------------------------------------------------
+
+    def rows_at(self, t_s: float) -> tuple[list[Row], dict[str, str], float]:
+        """The rows available at t_s, why the others are missing, and the newest stamp used.
+
+        Returns
+        -------
+        rows : list of Row
+            The measurements to fuse.
+        missing : dict
+            Row name -> "absent" (no bracketing samples) or "frozen" (a stuck reading).
+        newest : float
+            The newest sample stamp behind the rows.
+        """
+        rows = []
+        missing: dict[str, str] = {}
+        newest = -math.inf
+        cache: dict[str, tuple[tuple[float, ...], float] | None] = {}
+        for name, (channel, component, index) in ROWS.items():
+            cfg = self.settings.sensors.get(name)
+            if cfg is None or not cfg.use:
+                continue
+            if channel not in cache:
+                cache[channel] = self.channels[channel].at(t_s)
+            found = cache[channel]
+            if found is None:
+                missing[name] = "absent"
+                continue
+            if self.channels[channel].frozen_for_s(t_s) >= cfg.frozen_s:
+                missing[name] = "frozen"
+                continue
+            value, stamp = found
+            newest = max(newest, stamp)
+            rows.append(Row(name, value[component], index, cfg.std * cfg.std, cfg.gate_nis))
+        return rows, missing, newest
+
+    def _input_at(self, t_s: float) -> tuple[float, float, float]:
+        found = self.channels["pressure"].latest_before(t_s)
+        if found is None:
+            self.missing_input += 1
+            return (0.0, 0.0, 0.0)
+        value, _ = found
+        return (value[0], value[1], value[2])
+
+    def tick(self, t_est_s: float) -> dict[str, TickResult]:
+        """Advance every estimator to t_est_s; returns their results (empty before the start)."""
+        if self.t_s is None:
+            rows, _, _ = self.rows_at(t_est_s)
+            angles = [r.z for r in rows if r.index == ANGLE]
+            if not angles:
+                return {}  # wait for a first angle: a filter started far off gates out the truth
+            rates = [r.z for r in rows if r.index == RATE]
+            for est in self.estimators.values():
+                est.x = [sum(angles) / len(angles), rates[0] if rates else 0.0]
+            self.t_s = t_est_s
+            return {}
+        if t_est_s <= self.t_s:
+            return {}
+        span = t_est_s - self.t_s
+        n = max(1, math.ceil(span / self.settings.max_substep_s - 1e-9))
+        dt = span / n
+        results: dict[str, TickResult] = {}
+        last_rows: dict[str, dict[str, RowResult]] = {name: {} for name in self.estimators}
+        newest = -math.inf
+        for j in range(n):
+            t0 = self.t_s + j * dt
+            t1 = t0 + dt
+            u = self._input_at(t0)
+            rows, missing, stamp = self.rows_at(t1)
+            newest = max(newest, stamp)
+            for name, est in self.estimators.items():
+                est.predict(u, dt, rows)
+                for result in est.update(rows):
+                    last_rows[name][result.name] = result
+                for row_name, why in missing.items():
+                    status = "rejected" if why == "frozen" else "absent"
+                    last_rows[name][row_name] = RowResult(row_name, status, 0.0, 0.0, 0.0)
+        self.t_s = t_est_s
+        for name, est in self.estimators.items():
+            for row_name, result in last_rows[name].items():
+                if result.status == "rejected" and name == self.primary:
+                    self.rejected_counts[row_name] += 1
+            results[name] = TickResult(t_est_s, list(est.x), [list(r) for r in est.P],
+                                       last_rows[name], newest)
+        return results
+
+    @property
+    def primary(self) -> str:
+        return next(iter(self.estimators))

@@ -1,0 +1,283 @@
+"""The estimators of thesis 3.4-3.5 and appendix C, one interface in the filterpy manner.
+
+State x = (q [rad], q_dot [rad/s]); input u = the measured chamber pressures (p1, p2, p3) [Pa].
+Every estimator has ``predict(u_pa, dt_s, rows)`` and ``update(rows)``, the state ``x`` (2,) and
+covariance ``P`` (2, 2), the process noise ``Q`` (2, 2) of the last step, and keeps
+``x_prior``/``P_prior`` (after predict) and ``x_post``/``P_post`` (after update).
+
+Measurements are scalar rows z = H x + v with H = e_i: angle rows (accelerometer, integrated
+gyro, wire: H = [1 0]) or rate rows (the gyro as a rate: H = [0 1]). Rows are fused one at a
+time (exact for a diagonal R) in Joseph form, which "works for non-optimal K" and keeps P
+symmetric positive definite; each row is gated on its normalised innovation squared (NIS).
+
+* ``KinematicKF``: the thesis's baseline; a constant-velocity model, no dynamics, no input.
+* ``EKF``: eq 3.16-3.22 with the PCC model; the prediction is the local-linearisation step of
+  model.discretize (stable at any dt), F = exp(A dt) in place of eq 3.11-3.15's Euler Jacobian.
+* ``REKF``: eq 3.23-3.27 with 3.20-3.22 (Einicke and White 1999), B_t and D_t configurable.
+  With D_t = 0 and B_t = I it is the EKF exactly.
+* ``UKF``: appendix C with Julier's sigma points, W0 = kappa / (n + kappa) = 0.4 (kappa = 4/3,
+  so that n / (1 - W0) = n + kappa as eq C.5 writes); the update is linear because h is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import msgspec
+
+from model.discretize import step
+from model.parameters import NOMINAL, JointParameters
+from services.fusion.smallmat import Matrix, add, inverse, matmul, sub, symmetrize2, transpose
+
+Vec3 = tuple[float, float, float]
+
+ANGLE, RATE = 0, 1  # state index a row measures
+
+
+class FilterTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Process noise and initial uncertainty shared by every estimator.
+
+    Attributes
+    ----------
+    accel_psd_rad2_per_s3 : float
+        Spectral density q_c of the white angular acceleration that the model does not explain
+        (model mismatch, unmodelled pneumatics). Q = q_c [[dt^3/3, dt^2/2], [dt^2/2, dt]].
+    angle_psd_rad2_per_s : float
+        Spectral density of a white rate error, added to Q's angle entry: q_a dt.
+    initial_angle_var_rad2, initial_rate_var_rad2_per_s2 : float
+        P at start (the robot starts at rest near q = 0).
+    """
+
+    accel_psd_rad2_per_s3: float = 2.0
+    angle_psd_rad2_per_s: float = 1e-6
+    initial_angle_var_rad2: float = 1e-3
+    initial_rate_var_rad2_per_s2: float = 1e-2
+
+
+class RekfTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """B_t and D_t of eq 3.23-3.24.
+
+    Attributes
+    ----------
+    b_t : (2, 2) list
+        Process noise input matrix B_t.
+    d_t_scale : dict
+        Per measurement row name, d such that that row of D_t is d * H (the part of the process
+        noise that the row's observation noise shares). Rows not named get 0.
+    """
+
+    b_t: list[list[float]] = msgspec.field(default_factory=lambda: [[1.0, 0.0], [0.0, 1.0]])
+    d_t_scale: dict[str, float] = {}
+
+
+@dataclass(slots=True)
+class Row:
+    """One scalar measurement at the estimation time."""
+
+    name: str
+    z: float
+    index: int  # ANGLE (H = [1 0]) or RATE (H = [0 1])
+    r_var: float
+    gate_nis: float = math.inf
+
+
+@dataclass(slots=True)
+class RowResult:
+    """What happened to one row: the diagnostics of StateEstimate.sensors."""
+
+    name: str
+    status: str  # "fused", "rejected"
+    innovation: float
+    innovation_var: float
+    nis: float
+
+
+def process_noise(dt_s: float, tuning: FilterTuning) -> Matrix:
+    """Q of a white angular acceleration (plus a small white rate) over dt_s."""
+    qc = tuning.accel_psd_rad2_per_s3
+    dt2 = dt_s * dt_s
+    return [
+        [qc * dt2 * dt_s / 3.0 + tuning.angle_psd_rad2_per_s * dt_s, qc * dt2 / 2.0],
+        [qc * dt2 / 2.0, qc * dt_s],
+    ]
+
+
+def propagate_covariance(f: Matrix, p: Matrix, q: Matrix) -> Matrix:
+    """F P F^T + Q for 2 x 2 matrices, symmetric by construction."""
+    (f00, f01), (f10, f11) = f
+    (p00, p01), (p10, p11) = p
+    a00, a01 = f00 * p00 + f01 * p10, f00 * p01 + f01 * p11
+    a10, a11 = f10 * p00 + f11 * p10, f10 * p01 + f11 * p11
+    c00 = a00 * f00 + a01 * f01 + q[0][0]
+    c01 = a00 * f10 + a01 * f11 + 0.5 * (q[0][1] + q[1][0])
+    c11 = a10 * f10 + a11 * f11 + q[1][1]
+    return [[c00, c01], [c01, c11]]
+
+
+@dataclass
+class Estimator:
+    """Common state, the Joseph-form sequential update and the bookkeeping."""
+
+    name = "base"
+    joint: JointParameters = NOMINAL
+    tuning: FilterTuning = field(default_factory=FilterTuning)
+    x: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    P: Matrix = field(default_factory=list)
+    Q: Matrix = field(default_factory=lambda: [[0.0, 0.0], [0.0, 0.0]])
+    rejected_nonfinite: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.P:
+            self.P = [[self.tuning.initial_angle_var_rad2, 0.0],
+                      [0.0, self.tuning.initial_rate_var_rad2_per_s2]]
+        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+        self.x_post, self.P_post = list(self.x), [list(r) for r in self.P]
+
+    def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        """Advance x and P by dt_s under input u_pa (``rows`` only matter to the REKF)."""
+        x, f_mat = self._propagate(u_pa, dt_s)
+        self.Q = process_noise(dt_s, self.tuning)
+        self.P = propagate_covariance(f_mat, self.P, self.Q)  # eq 3.19
+        self.x = x
+        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+
+    def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
+        raise NotImplementedError
+
+    def update(self, rows: list[Row]) -> list[RowResult]:
+        """Fuse the rows one by one (eq 3.20-3.22 in Joseph form); gate each on its NIS."""
+        results = []
+        for row in rows:
+            results.append(self._update_row(row))
+        self.x_post, self.P_post = list(self.x), [list(r) for r in self.P]
+        return results
+
+    def _update_row(self, row: Row) -> RowResult:
+        i = row.index
+        p = self.P
+        if not (math.isfinite(row.z) and math.isfinite(row.r_var) and row.r_var > 0.0):
+            self.rejected_nonfinite += 1
+            return RowResult(row.name, "rejected", 0.0, p[i][i] + max(row.r_var, 0.0), 0.0)
+        innovation = row.z - self.x[i]  # z - h(x_prior), h(x) = H x
+        s = p[i][i] + row.r_var  # H P H^T + R
+        nis = innovation * innovation / s
+        if nis > row.gate_nis:
+            return RowResult(row.name, "rejected", innovation, s, nis)
+        k0, k1 = p[0][i] / s, p[1][i] / s  # eq 3.20
+        self.x = [self.x[0] + k0 * innovation, self.x[1] + k1 * innovation]  # eq 3.21
+        # eq 3.22 in Joseph form: (I - K H) P (I - K H)^T + K R K^T
+        a = [[1.0 - (k0 if i == 0 else 0.0), -(k0 if i == 1 else 0.0)],
+             [-(k1 if i == 0 else 0.0), 1.0 - (k1 if i == 1 else 0.0)]]  # I - K H
+        apa = propagate_covariance(a, p, ((0.0, 0.0), (0.0, 0.0)))
+        r = row.r_var
+        self.P = symmetrize2([
+            [apa[0][0] + k0 * k0 * r, apa[0][1] + k0 * k1 * r],
+            [apa[1][0] + k1 * k0 * r, apa[1][1] + k1 * k1 * r],
+        ])
+        return RowResult(row.name, "fused", innovation, s, nis)
+
+
+@dataclass
+class KinematicKF(Estimator):
+    """The thesis's baseline: constant velocity, no model, no input."""
+
+    name = "kf"
+
+    def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
+        return [self.x[0] + dt_s * self.x[1], self.x[1]], [[1.0, dt_s], [0.0, 1.0]]
+
+
+@dataclass
+class EKF(Estimator):
+    """Eq 3.16-3.22 on the PCC model with the local-linearisation step."""
+
+    name = "ekf"
+
+    def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
+        x_next, f_mat, _ = step((self.x[0], self.x[1]), u_pa, dt_s, self.joint)
+        return [x_next[0], x_next[1]], [list(f_mat[0]), list(f_mat[1])]
+
+
+@dataclass
+class REKF(EKF):
+    """Eq 3.23-3.27: the prediction already uses z_k through the correlation D_t."""
+
+    name = "rekf"
+    rekf: RekfTuning = field(default_factory=RekfTuning)
+
+    def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        f, f_mat = self._propagate(u_pa, dt_s)
+        q = process_noise(dt_s, self.tuning)
+        self.Q = q
+        b = self.rekf.b_t
+        used = [r for r in rows or () if math.isfinite(r.z) and r.r_var > 0.0]
+        if not used:  # no z_k: eq 3.25-3.26 reduce to f(x) and A P A^T + B_t Q B_t^T
+            self.x = f
+            self.P = propagate_covariance(f_mat, self.P, matmul(matmul(b, q), transpose(b)))
+            self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+            return
+        m = len(used)
+        h = [[1.0 if r.index == j else 0.0 for j in range(2)] for r in used]
+        scale = self.rekf.d_t_scale
+        d = [[scale.get(r.name, 0.0) * hj for hj in hr] for r, hr in zip(used, h, strict=True)]
+        r_mat = [[used[i].r_var if i == j else 0.0 for j in range(m)] for i in range(m)]
+        q_dt = matmul(q, transpose(d))  # Q D_t^T (2 x m)
+        r_bar_inv = inverse(add(r_mat, matmul(d, q_dt)))  # eq 3.27: Rbar = R + D_t Q D_t^T
+        gain = matmul(matmul(b, q_dt), r_bar_inv)  # B_t Q D_t^T Rbar^-1 (2 x m)
+        hf = [f[r.index] for r in used]
+        residual = [[r.z - hfi] for r, hfi in zip(used, hf, strict=True)]  # z - H f(x)
+        corr = matmul(gain, residual)
+        self.x = [f[0] + corr[0][0], f[1] + corr[1][0]]  # eq 3.25
+        a_tilde = sub(f_mat, matmul(gain, h))  # A - B_t Q D_t^T Rbar^-1 H
+        q_reduced = sub(q, matmul(matmul(q_dt, r_bar_inv), transpose(q_dt)))
+        # eq 3.26: (A - ...) P (A - ...)^T + B_t (Q - Q D_t^T Rbar^-1 D_t Q) B_t^T
+        self.P = propagate_covariance(a_tilde, self.P, matmul(matmul(b, q_reduced), transpose(b)))
+        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+
+
+@dataclass
+class UKF(Estimator):
+    """Appendix C: sigma points through the PCC step; the linear h makes the update a KF's."""
+
+    name = "ukf"
+    kappa: float = 4.0 / 3.0
+
+    def sigma_points(self) -> tuple[list[list[float]], list[float]]:
+        """Julier's 2n + 1 points and weights (eq C.1-C.8)."""
+        n = 2
+        scale = n + self.kappa
+        p = self.P
+        # Cholesky of scale * P (2 x 2)
+        l00 = math.sqrt(scale * p[0][0])
+        l10 = scale * p[1][0] / l00
+        l11 = math.sqrt(max(scale * p[1][1] - l10 * l10, 0.0))
+        cols = [(l00, l10), (0.0, l11)]
+        x = self.x
+        points = [list(x)]
+        points += [[x[0] + c[0], x[1] + c[1]] for c in cols]
+        points += [[x[0] - c[0], x[1] - c[1]] for c in cols]
+        w0 = self.kappa / scale
+        wi = 1.0 / (2.0 * scale)
+        return points, [w0] + [wi] * (2 * n)
+
+    def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        points, weights = self.sigma_points()
+        moved = [step((s[0], s[1]), u_pa, dt_s, self.joint)[0] for s in points]
+        mean = [sum(w * s[0] for w, s in zip(weights, moved, strict=True)),
+                sum(w * s[1] for w, s in zip(weights, moved, strict=True))]  # eq C.9
+        self.Q = process_noise(dt_s, self.tuning)
+        p = [[self.Q[0][0], self.Q[0][1]], [self.Q[1][0], self.Q[1][1]]]
+        for w, s in zip(weights, moved, strict=True):  # eq C.10
+            d0, d1 = s[0] - mean[0], s[1] - mean[1]
+            p[0][0] += w * d0 * d0
+            p[0][1] += w * d0 * d1
+            p[1][1] += w * d1 * d1
+        p[1][0] = p[0][1]
+        self.x, self.P = mean, p
+        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+
+
+ESTIMATORS: dict[str, type[Estimator]] = {
+    "rekf": REKF, "ekf": EKF, "ukf": UKF, "kf": KinematicKF,
+}

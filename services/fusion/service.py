@@ -1,0 +1,102 @@
+"""The fusion service: aligned REKF (or peer) estimates on state/estimate at fusion_rate_hz.
+
+Subscribes imu/angles, wire/sample and valves/measured (the input u); mocap/angle only to log
+the estimate's error, never fused. Each tick estimates at t = now - lag from the buffered
+samples (services.fusion.core) and publishes x, P, the estimator's name, the newest sample time
+it used, and per measurement row its innovation, innovation variance, NIS and status.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+from schemas import (
+    ImuAngles,
+    Message,
+    MocapAngle,
+    PressureMeasured,
+    SensorReport,
+    SensorStatus,
+    StateEstimate,
+    WireSample,
+    keys,
+)
+from services.fusion.core import FusionCore, FusionSettings
+from services.runtime import Service, run_service
+
+log = logging.getLogger("softfuse")
+NS = 1e-9
+
+
+class FusionService(Service):
+    """Resample, align and fuse the sensor streams; publish state/estimate."""
+
+    NAME = "fusion"
+    DESCRIPTION = "Fuse imu/angles, wire/sample and valves/measured into state/estimate."
+    Params = FusionSettings
+
+    def __init__(self, node, params: FusionSettings) -> None:  # noqa: ANN001
+        super().__init__(node, params)
+        self.core = FusionCore(settings=params)
+        self.lock = threading.Lock()
+        self.estimate = node.publisher(keys.STATE_ESTIMATE, StateEstimate)
+        self.mocap_sq_err = 0.0
+        self.mocap_n = 0
+        self.last_theta = math.nan
+        node.subscribe(keys.IMU_ANGLES, self._on_message)
+        node.subscribe(keys.WIRE_SAMPLE, self._on_message)
+        node.subscribe(keys.VALVES_MEASURED, self._on_message)
+        node.subscribe(keys.MOCAP_ANGLE, self._on_message)
+
+    def _on_message(self, _key: str, m: Message) -> None:
+        t_s = m.t_ns * NS
+        with self.lock:
+            if isinstance(m, ImuAngles):
+                self.core.add_imu(t_s, m.theta_accel_rad, m.theta_gyro_rad, m.omega_gyro_rps)
+            elif isinstance(m, WireSample):
+                self.core.add_wire(t_s, m.theta_wire_rad)
+            elif isinstance(m, PressureMeasured):
+                self.core.add_pressure(t_s, m.pressure_pa)
+            elif isinstance(m, MocapAngle) and m.tracking_valid and math.isfinite(self.last_theta):
+                self.mocap_sq_err += (self.last_theta - m.theta_rad) ** 2
+                self.mocap_n += 1
+
+    def run(self) -> None:
+        primary = self.core.primary
+        next_report = time.monotonic() + 5.0
+        for _ in self.node.every(self.params.fusion_rate_hz):
+            t_est = time.time() - self.params.lag_s
+            with self.lock:
+                results = self.core.tick(t_est)
+            result = results.get(primary)
+            if result is None:
+                continue
+            self.last_theta = result.x[0]
+            p = result.P
+            newest = result.t_newest_sample_s
+            self.estimate.put(StateEstimate(
+                t_ns=int(round(t_est * 1e9)),
+                estimator=primary,
+                theta_rad=result.x[0],
+                omega_rps=result.x[1],
+                covariance=(p[0][0], p[0][1], p[1][0], p[1][1]),
+                t_newest_sample_ns=int(round(newest * 1e9)) if math.isfinite(newest) else 0,
+                sensors=[
+                    SensorReport(name=r.name, status=SensorStatus(r.status),
+                                 innovation=r.innovation, innovation_var=r.innovation_var,
+                                 nis=r.nis)
+                    for r in result.rows.values()
+                ],
+            ))
+            if time.monotonic() >= next_report and self.mocap_n:
+                rms = math.degrees(math.sqrt(self.mocap_sq_err / self.mocap_n))
+                log.info("estimate - mocap: %.3f deg RMS over %d frames", rms, self.mocap_n)
+                self.mocap_sq_err, self.mocap_n = 0.0, 0
+                next_report += 5.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(FusionService, argv)

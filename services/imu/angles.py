@@ -1,0 +1,93 @@
+"""The imu service's angle math, eq 3.5-3.7 and gyro integration, with rest alignment.
+
+Pure logic (no Zenoh): used by the imu service and by ``softfuse eval`` alike.
+
+The thesis matched the IMUs' orientations at the origin before each run. ``ImuAngleTracker``
+does the same from data: while ``calibration_s`` has not passed since the first sample (the
+robot rests), it averages the accelerometer angle and the relative gyro rate; afterwards it
+subtracts those offsets (the tip's mounting misalignment and the gyro's bias at rest).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from model.sensor_geometry import THESIS_MOUNT, Mount, accel_angle_rad, gyro_relative_rate_rps
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(slots=True)
+class ImuAngleSample:
+    """What the imu service publishes as ImuAngles."""
+
+    t_s: float
+    theta_accel_rad: float
+    theta_gyro_rad: float
+    omega_gyro_rps: float
+    accel_norm_base_mps2: float
+    accel_norm_tip_mps2: float
+    calibrated: bool
+
+
+class ImuAngleTracker:
+    """Accelerometer angle (eq 3.7), integrated relative gyro rate, rest offsets.
+
+    Parameters
+    ----------
+    calibration_s : float
+        How long the robot rests at start; offsets are averaged over it (0: no alignment).
+    base, tip : Mount
+        Each IMU's bending axis and "up" in its own axes.
+    """
+
+    def __init__(
+        self, calibration_s: float = 2.0, base: Mount = THESIS_MOUNT, tip: Mount = THESIS_MOUNT
+    ) -> None:
+        self.calibration_s = calibration_s
+        self.base = base
+        self.tip = tip
+        self._t0: float | None = None
+        self._t_last: float | None = None
+        self._rate_last = 0.0
+        self._sum_accel = 0.0
+        self._sum_rate = 0.0
+        self._n = 0
+        self.accel_offset_rad = 0.0
+        self.gyro_bias_rps = 0.0
+        self.calibrated = calibration_s <= 0.0
+        self.theta_gyro_rad = 0.0
+
+    def update(
+        self, t_s: float, accel_base: Vec3, gyro_base: Vec3, accel_tip: Vec3, gyro_tip: Vec3
+    ) -> ImuAngleSample:
+        raw_angle = accel_angle_rad(accel_base, accel_tip, self.base, self.tip)
+        raw_rate = gyro_relative_rate_rps(gyro_base, gyro_tip, self.base, self.tip)
+        if self._t0 is None:
+            self._t0 = t_s
+        if not self.calibrated:
+            self._sum_accel += raw_angle
+            self._sum_rate += raw_rate
+            self._n += 1
+            self.accel_offset_rad = self._sum_accel / self._n
+            self.gyro_bias_rps = self._sum_rate / self._n
+            if t_s - self._t0 >= self.calibration_s:
+                self.calibrated = True
+        rate = raw_rate - self.gyro_bias_rps
+        if self._t_last is not None and t_s > self._t_last:
+            # trapezoidal integration of the relative rate between samples
+            self.theta_gyro_rad += 0.5 * (rate + self._rate_last) * (t_s - self._t_last)
+        if not self.calibrated:
+            self.theta_gyro_rad = 0.0  # at rest: the angle is zero by definition
+        self._t_last = t_s
+        self._rate_last = rate
+        return ImuAngleSample(
+            t_s=t_s,
+            theta_accel_rad=raw_angle - self.accel_offset_rad,
+            theta_gyro_rad=self.theta_gyro_rad,
+            omega_gyro_rps=rate,
+            accel_norm_base_mps2=math.sqrt(sum(a * a for a in accel_base)),
+            accel_norm_tip_mps2=math.sqrt(sum(a * a for a in accel_tip)),
+            calibrated=self.calibrated,
+        )

@@ -1,0 +1,141 @@
+"""Alignment with crafted time stamps: interpolation, gaps, late, duplicated, out-of-order."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.fusion.alignment import Channel
+from services.fusion.core import FusionCore, FusionSettings, SensorSettings
+
+
+def test_interpolates_between_bracketing_samples():
+    ch = Channel("wire", max_gap_s=0.05)
+    for t, v in [(1.00, 0.10), (1.01, 0.20), (1.02, 0.40)]:
+        ch.add(t, (v,), -math.inf)
+    value, stamp = ch.at(1.015)
+    assert value[0] == pytest.approx(0.30)
+    assert stamp == 1.02
+    assert ch.at(1.00)[0] == (0.10,)
+
+
+def test_no_bracketing_sample_means_absent_never_stale():
+    ch = Channel("wire", max_gap_s=0.05)
+    ch.add(1.00, (0.1,), -math.inf)
+    ch.add(1.01, (0.2,), -math.inf)
+    assert ch.at(1.02) is None  # newer than every sample: no extrapolation
+    assert ch.at(0.99) is None  # older than every sample
+    ch.add(1.20, (0.9,), -math.inf)  # a 190 ms gap
+    assert ch.at(1.10) is None
+
+
+def test_duplicates_out_of_order_and_late_are_counted():
+    ch = Channel("imu", max_gap_s=0.05)
+    ch.add(1.00, (1.0,), -math.inf)
+    ch.add(1.02, (3.0,), -math.inf)
+    ch.add(1.01, (2.0,), -math.inf)  # out of order: sorted in
+    ch.add(1.02, (3.0,), -math.inf)  # duplicate: dropped
+    ch.add(0.95, (0.5,), estimated_up_to_s=1.0)  # late: the estimate at 1.0 is already out
+    assert ch.times == [0.95, 1.00, 1.01, 1.02]
+    assert ch.stats.out_of_order == 2 and ch.stats.duplicated == 1 and ch.stats.late == 1
+    assert ch.at(1.005)[0][0] == pytest.approx(1.5)
+
+
+def test_history_is_bounded():
+    ch = Channel("imu", max_gap_s=0.05, history_s=1.0)
+    for k in range(1000):
+        ch.add(k * 0.01, (float(k),), -math.inf)
+    assert ch.times[0] >= 9.99 - 1.0 - 1e-9
+    assert len(ch.times) <= 101
+
+
+def test_frozen_reading_is_detected():
+    ch = Channel("wire", max_gap_s=0.05)
+    for k in range(10):
+        ch.add(k * 0.01, (0.01 * k,), -math.inf)
+    assert ch.frozen_for_s(0.09) == 0.0
+    for k in range(10, 40):
+        ch.add(k * 0.01, (0.09,), -math.inf)
+    assert ch.frozen_for_s(0.39) == pytest.approx(0.30)
+
+
+def _core(**sensors) -> FusionCore:
+    settings = FusionSettings(
+        estimator="ekf",
+        sensors={"accel": SensorSettings(std=0.02), "gyro": SensorSettings(use=False, std=0.1),
+                 "gyro_rate": SensorSettings(std=0.01, gate_nis=math.inf),
+                 "wire": SensorSettings(std=0.02), **sensors},
+    )
+    return FusionCore(settings=settings)
+
+
+def test_a_silent_channel_leaves_the_update():
+    core = _core()
+    for k in range(300):
+        t = k * 0.01
+        tiny = 1e-6 * (k % 7)  # real readings are never repeated exactly (that is "frozen")
+        core.add_imu(t, 0.2 + tiny, 0.2, tiny)
+        if t < 1.0:
+            core.add_wire(t, 0.2 - tiny)
+        core.add_pressure(t, (0.0, 0.0, 0.0))
+    core.tick(0.5)
+    results = core.tick(0.9)["ekf"]
+    assert results.rows["wire"].status == "fused"
+    results = core.tick(2.5)["ekf"]
+    assert results.rows["wire"].status == "absent"
+    assert results.rows["accel"].status == "fused"
+    assert results.x[0] == pytest.approx(0.2, abs=0.01)
+
+
+def test_a_slow_tick_uses_every_sample_since_the_last():
+    """One tick after 0.5 s integrates the 50 gyro-rate samples in between, not just one."""
+    weightless = {"accel": SensorSettings(std=1e3), "wire": SensorSettings(use=False, std=1.0)}
+    core = _core(**weightless)
+    for k in range(200):
+        t = k * 0.01
+        rate = (0.4 if 0.5 <= t < 1.0 else 0.0) + 1e-6 * (k % 7)
+        core.add_imu(t, 1e-6 * (k % 5), 0.0, rate)
+        core.add_pressure(t, (0.0, 0.0, 0.0))
+    core.tick(0.5)
+    fast = _core(**weightless)
+    for k in range(200):
+        t = k * 0.01
+        fast.add_imu(t, 1e-6 * (k % 5), 0.0, (0.4 if 0.5 <= t < 1.0 else 0.0) + 1e-6 * (k % 7))
+        fast.add_pressure(t, (0.0, 0.0, 0.0))
+    fast.tick(0.5)
+    slow_result = core.tick(1.0)["ekf"]
+    for k in range(51, 101):
+        fast_result = fast.tick(k * 0.01)["ekf"]
+    assert slow_result.x[0] == pytest.approx(fast_result.x[0], rel=1e-9)
+    assert slow_result.x[0] > 0.15  # about 0.4 rad/s for 0.5 s
+
+
+def test_stamps_newest_sample_used():
+    core = _core()
+    for k in range(100):
+        tiny = 1e-6 * (k % 7)
+        core.add_imu(k * 0.01 + 0.001, 0.1 + tiny, 0.1, tiny)
+        core.add_wire(k * 0.01 + 0.002, 0.1 + tiny)
+        core.add_pressure(k * 0.01, (0.0, 0.0, 0.0))
+    core.tick(0.5)
+    result = core.tick(0.505)["ekf"]
+    assert result.t_newest_sample_s == pytest.approx(0.512)
+
+
+def test_a_frozen_channel_is_rejected_within_its_window():
+    core = _core()
+    status = {}
+    for k in range(300):
+        t = k * 0.01
+        tiny = 1e-6 * (k % 7)
+        core.add_imu(t, 0.2 + tiny, 0.2, tiny)
+        core.add_wire(t, 0.2 + tiny if t < 1.0 else 0.2 + 2e-6)  # stuck from 1.0 s on
+        core.add_pressure(t, (0.0, 0.0, 0.0))
+        if k >= 5:
+            result = core.tick(t - 0.03).get("ekf")
+            if result is not None:
+                status[round(t - 0.03, 2)] = result.rows["wire"].status
+    assert status[0.9] == "fused"
+    assert status[1.2] == "fused"  # frozen for 0.2 s: not yet
+    assert status[1.3] == "rejected"  # frozen for 0.3 s > 0.25 s

@@ -1,0 +1,195 @@
+"""The estimators: equivalences to 1e-12, covariance health, bad input, stability."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+import scipy.linalg
+from filterpy.kalman import JulierSigmaPoints, KalmanFilter, UnscentedKalmanFilter
+
+from model.discretize import step
+from model.parameters import NOMINAL, PSI_TO_PA
+from services.fusion.estimators import (
+    ANGLE,
+    EKF,
+    RATE,
+    REKF,
+    UKF,
+    FilterTuning,
+    KinematicKF,
+    RekfTuning,
+    Row,
+    process_noise,
+)
+from services.fusion.smallmat import is_spd2
+
+TUNING = FilterTuning(accel_psd_rad2_per_s3=0.5, angle_psd_rad2_per_s=1e-5)
+A = np.array([[0.0, 1.0], [-12.0, -3.0]])
+B = np.array([[0.0], [2e-5]])
+
+
+class LinearEKF(EKF):
+    """The EKF on a linear model x' = A x + B p3: its step is exact, its Jacobian exp(A dt)."""
+
+    def _propagate(self, u_pa, dt_s):
+        aug = np.zeros((3, 3))
+        aug[:2, :2] = A * dt_s
+        aug[:2, 2:] = B * dt_s
+        e = scipy.linalg.expm(aug)
+        x = e[:2, :2] @ np.array(self.x) + e[:2, 2] * u_pa[2]
+        return [float(x[0]), float(x[1])], e[:2, :2].tolist()
+
+
+def _rows(rng: random.Random, with_rate: bool = True) -> list[Row]:
+    rows = [Row("accel", rng.gauss(0.3, 0.05), ANGLE, 0.02**2),
+            Row("wire", rng.gauss(0.3, 0.05), ANGLE, 0.03**2)]
+    if with_rate:
+        rows.append(Row("gyro_rate", rng.gauss(0.0, 0.1), RATE, 0.005**2))
+    return rows
+
+
+def test_ekf_equals_a_linear_kalman_filter_on_a_linear_model():
+    rng = random.Random(3)
+    ekf = LinearEKF(tuning=TUNING)
+    kf = KalmanFilter(dim_x=2, dim_z=3)
+    kf.x = np.zeros((2, 1))
+    kf.P = np.array(ekf.P)
+    for k in range(300):
+        dt = 0.005 + 0.02 * rng.random()
+        u = (0.0, 0.0, 1e5 * math.sin(0.05 * k))
+        aug = np.zeros((3, 3))
+        aug[:2, :2] = A * dt
+        aug[:2, 2:] = B * dt
+        e = scipy.linalg.expm(aug)
+        rows = _rows(rng)
+        ekf.predict(u, dt)
+        ekf.update(rows)
+        kf.F = e[:2, :2]
+        kf.B = e[:2, 2:]
+        kf.Q = np.array(process_noise(dt, TUNING))
+        kf.predict(u=np.array([[u[2]]]))
+        kf.H = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+        kf.R = np.diag([r.r_var for r in rows])
+        kf.update(np.array([[r.z] for r in rows]))
+        np.testing.assert_allclose(ekf.x, kf.x[:, 0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ekf.P, kf.P, rtol=1e-12, atol=1e-14)
+
+
+def test_rekf_with_zero_d_and_identity_b_equals_the_ekf():
+    rng = random.Random(5)
+    ekf = EKF(tuning=TUNING)
+    rekf = REKF(tuning=TUNING, rekf=RekfTuning(d_t_scale={"accel": 0.0, "wire": 0.0}))
+    for k in range(2000):
+        dt = 0.001 + 0.12 * rng.random()
+        u = (0.0, 0.0, 25 * PSI_TO_PA * (0.5 + 0.5 * math.sin(0.01 * k)))
+        rows = _rows(rng)
+        ekf.predict(u, dt, rows)
+        rekf.predict(u, dt, rows)
+        ekf.update(rows)
+        rekf.update(rows)
+        np.testing.assert_allclose(rekf.x, ekf.x, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(rekf.P, ekf.P, rtol=1e-12, atol=1e-16)
+
+
+def test_rekf_with_nonzero_d_uses_the_measurement_in_its_prediction():
+    rows = [Row("accel", 0.4, ANGLE, 0.02**2)]
+    plain = REKF(tuning=TUNING)
+    robust = REKF(tuning=TUNING, rekf=RekfTuning(d_t_scale={"accel": 1.0}))
+    plain.predict((0.0, 0.0, 0.0), 0.01, rows)
+    robust.predict((0.0, 0.0, 0.0), 0.01, rows)
+    assert robust.x[0] > plain.x[0]  # pulled toward z = 0.4 already in eq 3.25
+    assert robust.P[0][0] < plain.P[0][0]
+    assert is_spd2(robust.P)
+
+
+def test_ukf_agrees_with_filterpy_given_the_same_model_and_sigma_points():
+    """Q = 0 here: filterpy's update reuses the propagated sigma points (without Q), ours uses
+    the predicted covariance; for a linear h both are the same when Q is zero."""
+    rng = random.Random(11)
+    tuning = FilterTuning(accel_psd_rad2_per_s3=0.0, angle_psd_rad2_per_s=0.0,
+                          initial_angle_var_rad2=0.05, initial_rate_var_rad2_per_s2=0.5)
+    ours = UKF(tuning=tuning, x=[0.2, -0.5])
+    u = (0.0, 0.0, 30 * PSI_TO_PA)
+
+    def fx(x, dt):
+        return np.array(step((x[0], x[1]), u, dt, NOMINAL)[0])
+
+    h = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    ref = UnscentedKalmanFilter(dim_x=2, dim_z=3, dt=0.02, hx=lambda x: h @ x, fx=fx,
+                                points=JulierSigmaPoints(2, kappa=4.0 / 3.0))
+    assert ref.Wm[0] == pytest.approx(0.4)  # appendix C's W0
+    ref.x = np.array([0.2, -0.5])
+    ref.P = np.array(ours.P)
+    ref.Q = np.zeros((2, 2))
+    for _ in range(100):
+        rows = _rows(rng)
+        ours.predict(u, 0.02)
+        ref.predict()
+        np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-10, atol=1e-14)
+        ours.update(rows)
+        ref.R = np.diag([r.r_var for r in rows])
+        ref.update(np.array([r.z for r in rows]))
+        np.testing.assert_allclose(ours.x, ref.x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-8, atol=1e-14)
+
+
+@pytest.mark.parametrize("cls", [REKF, EKF, UKF, KinematicKF], ids=lambda c: c.name)
+def test_covariance_stays_symmetric_positive_definite(cls):
+    rng = random.Random(17)
+    est = cls(tuning=TUNING)
+    n = 100_000 if cls is REKF else 20_000
+    for _ in range(n):
+        dt = 10 ** rng.uniform(-3, math.log10(0.125))
+        u = (rng.uniform(0, 1e5), rng.uniform(0, 1e5), rng.uniform(0, 2.4e5))
+        rows = [r for r in _rows(rng) if rng.random() < 0.7]
+        for r in rows:
+            r.r_var *= 10 ** rng.uniform(-2, 2)
+        est.predict(u, dt, rows)
+        est.update(rows)
+        assert is_spd2(est.P), est.P
+        if abs(est.x[0]) > 3.0:  # keep the random walk in the joint's range
+            est.x = [math.copysign(3.0, est.x[0]), 0.0]
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("cls", [REKF, EKF, UKF, KinematicKF], ids=lambda c: c.name)
+def test_nonfinite_measurement_is_rejected_and_counted(cls, bad):
+    est = cls(tuning=TUNING)
+    est.predict((0.0, 0.0, 0.0), 0.01, [Row("accel", bad, ANGLE, 1e-4)])
+    before = (list(est.x), [list(r) for r in est.P])
+    results = est.update([Row("accel", bad, ANGLE, 1e-4)])
+    assert results[0].status == "rejected"
+    assert est.rejected_nonfinite == 1
+    assert (est.x, est.P) == before
+    assert all(math.isfinite(v) for v in est.x)
+
+
+def test_nis_gate_rejects_an_outlier_and_keeps_the_state():
+    est = EKF(tuning=TUNING)
+    est.predict((0.0, 0.0, 0.0), 0.01)
+    x = list(est.x)
+    result = est.update([Row("accel", 1.0, ANGLE, 0.02**2, gate_nis=10.83)])[0]
+    assert result.status == "rejected" and result.nis > 10.83
+    assert est.x == x
+
+
+@pytest.mark.parametrize("cls", [REKF, EKF, UKF], ids=lambda c: c.name)
+def test_stable_at_the_thesis_open_loop_cycle(cls):
+    """dt = 0.123 s (thesis 4.1): the filter tracks a constant bend without diverging."""
+    est = cls(tuning=TUNING)
+    u = (0.0, 0.0, 25 * PSI_TO_PA)
+    rng = random.Random(23)
+    for _ in range(500):
+        rows = [Row("accel", 0.55 + rng.gauss(0, 0.01), ANGLE, 0.02**2)]
+        est.predict(u, 0.123, rows)
+        est.update(rows)
+        assert abs(est.x[0]) < 2.0
+    assert est.x[0] == pytest.approx(0.55, abs=0.02)
+    assert abs(est.x[1]) < 0.1
+    eig = np.linalg.eigvals(np.array(est.P))
+    assert (eig > 0).all() and eig.max() < 1.0  # bounded, not growing
+    assert est.P[0][0] < 1e-3
