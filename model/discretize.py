@@ -106,9 +106,29 @@ def phi1_2(z: Mat2) -> Mat2:
     return ((c0 + c1 * n11, c1 * n12), (c1 * n21, c0 + c1 * n22))
 
 
+def expm_phi1_2(z: Mat2) -> tuple[Mat2, Mat2]:
+    """exp(Z) and phi1(Z) together, sharing the eigen-decomposition (the filters' hot path)."""
+    (z11, z12), (z21, z22) = z
+    s = 0.5 * (z11 + z22)
+    disc = s * s - (z11 * z22 - z12 * z21)
+    n11, n22 = z11 - s, z22 - s
+    if disc > _SMALL_D * _SMALL_D:  # real eigenvalues s +- d, the overdamped joint's case
+        d = math.sqrt(disc)
+        es = math.exp(s)
+        ed = math.exp(d)
+        e0, e1 = es * 0.5 * (ed + 1.0 / ed), es * 0.5 * (ed - 1.0 / ed) / d
+        plus, minus = _phi0_real(s + d), _phi0_real(s - d)
+        c0, c1 = 0.5 * (plus + minus), (plus - minus) / (2.0 * d)
+        return (
+            ((e0 + e1 * n11, e1 * z12), (e1 * z21, e0 + e1 * n22)),
+            ((c0 + c1 * n11, c1 * z12), (c1 * z21, c0 + c1 * n22)),
+        )
+    return expm2(z), phi1_2(z)
+
+
 def step(
-    x: Vec2, u_pa: Vec3, dt_s: float, p: JointParameters
-) -> tuple[Vec2, Mat2, tuple[Vec3, Vec3]]:
+    x: Vec2, u_pa: Vec3, dt_s: float, p: JointParameters, input_jacobian: bool = True
+) -> tuple[Vec2, Mat2, tuple[Vec3, Vec3] | None]:
     """One local-linearisation step of eq 3.9 with its discrete Jacobians.
 
     Parameters
@@ -119,6 +139,8 @@ def step(
         Chamber pressures [Pa], held constant over the step.
     dt_s : float
         Step length [s], > 0.
+    input_jacobian : bool
+        Compute gamma (the filters do not need it).
 
     Returns
     -------
@@ -126,19 +148,21 @@ def step(
         State at t_k + dt.
     f_matrix : (2, 2) tuple
         F = exp(A dt), d x_next / d x (exact for linear dynamics).
-    gamma : (2, 3) tuple
-        dt phi1(A dt) B, d x_next / d u.
+    gamma : (2, 3) tuple or None
+        dt phi1(A dt) B, d x_next / d u (None unless ``input_jacobian``).
     """
     if not dt_s > 0.0:
         raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
     f, a, b_row = jacobians(x, u_pa, p)
     z = ((0.0, dt_s), (a[1][0] * dt_s, a[1][1] * dt_s))
-    (p11, p12), (p21, p22) = phi1_2(z)
+    f_matrix, ((p11, p12), (p21, p22)) = expm_phi1_2(z)
     x_next = (
         x[0] + dt_s * (p11 * f[0] + p12 * f[1]),
         x[1] + dt_s * (p21 * f[0] + p22 * f[1]),
     )
+    if not input_jacobian:
+        return x_next, f_matrix, None
     g1, g2 = dt_s * p12, dt_s * p22
     b1, b2, b3 = b_row
     gamma = ((g1 * b1, g1 * b2, g1 * b3), (g2 * b1, g2 * b2, g2 * b3))
-    return x_next, expm2(z), gamma
+    return x_next, f_matrix, gamma

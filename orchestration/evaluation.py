@@ -38,6 +38,8 @@ class ScenarioResult:
     series: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     rejected: dict[str, int] = field(default_factory=dict)
     wire_rejected_after_s: float | None = None
+    #: estimator -> row -> mean NIS of its fused updates after settle_s (about 1 if consistent)
+    mean_nis: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def as_json(self) -> dict:
         return {
@@ -103,6 +105,8 @@ def evaluate(
     mocap_t: list[float] = []
     mocap_v: list[float] = []
     wire_rejections: list[float] = []
+    nis_sum: dict[str, dict[str, float]] = {name: {} for name in estimators}
+    nis_n: dict[str, dict[str, int]] = {name: {} for name in estimators}
 
     def advance_to(t_s: float) -> None:
         while plant.t_s < t_s - 1e-12:
@@ -156,6 +160,11 @@ def evaluate(
             est_t.append(t_est)
             for name, res in results.items():
                 est_q[name].append(res.x[0])
+                if t_est >= scenario.settle_s:
+                    for row in res.rows.values():
+                        if row.status == "fused":
+                            nis_sum[name][row.name] = nis_sum[name].get(row.name, 0.0) + row.nis
+                            nis_n[name][row.name] = nis_n[name].get(row.name, 0) + 1
             wire_row = results[core.primary].rows.get("wire")
             if wire_row is not None and wire_row.status == "rejected":
                 wire_rejections.append(t_est)
@@ -191,4 +200,5 @@ def evaluate(
         series=series if keep_series else {},
         rejected=dict(core.rejected_counts),
         wire_rejected_after_s=wire_after,
+        mean_nis={e: {r: nis_sum[e][r] / nis_n[e][r] for r in nis_sum[e]} for e in estimators},
     )

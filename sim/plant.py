@@ -91,14 +91,15 @@ class Plant:
         u0 = self.pressure_pa
         u1 = self.lag.advance(u0, self.command_pa, h)
         um = self.lag.advance(u0, self.command_pa, 0.5 * h)
-        x = self.x
-        k1 = dynamics(x, u0, p)
-        k2 = dynamics((x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1]), um, p)
-        k3 = dynamics((x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1]), um, p)
-        k4 = dynamics((x[0] + h * k3[0], x[1] + h * k3[1]), u1, p)
+        q, qd = self.x
+        f = dynamics
+        k1q, k1v = f((q, qd), u0, p)
+        k2q, k2v = f((q + 0.5 * h * k1q, qd + 0.5 * h * k1v), um, p)
+        k3q, k3v = f((q + 0.5 * h * k2q, qd + 0.5 * h * k2v), um, p)
+        k4q, k4v = f((q + h * k3q, qd + h * k3v), u1, p)
         self.x = (
-            x[0] + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
-            x[1] + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+            q + h / 6.0 * (k1q + 2.0 * k2q + 2.0 * k3q + k4q),
+            qd + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
         )
         self.pressure_pa = u1
         self.t_s += h

@@ -6,6 +6,8 @@ import math
 
 import pytest
 
+from model.dynamics import static_torque_balance
+from model.parameters import NOMINAL
 from services.fusion.alignment import Channel
 from services.fusion.core import FusionCore, FusionSettings, SensorSettings
 
@@ -60,9 +62,9 @@ def test_frozen_reading_is_detected():
     assert ch.frozen_for_s(0.39) == pytest.approx(0.30)
 
 
-def _core(**sensors) -> FusionCore:
+def _core(estimator: str = "ekf", **sensors) -> FusionCore:
     settings = FusionSettings(
-        estimator="ekf",
+        estimator=estimator,
         sensors={"accel": SensorSettings(std=0.02), "gyro": SensorSettings(use=False, std=0.1),
                  "gyro_rate": SensorSettings(std=0.01, gate_nis=math.inf),
                  "wire": SensorSettings(std=0.02), **sensors},
@@ -72,13 +74,14 @@ def _core(**sensors) -> FusionCore:
 
 def test_a_silent_channel_leaves_the_update():
     core = _core()
+    hold = (0.0, 0.0, static_torque_balance(0.2, NOMINAL) / NOMINAL.alpha_nm_per_pa)
     for k in range(300):
         t = k * 0.01
         tiny = 1e-6 * (k % 7)  # real readings are never repeated exactly (that is "frozen")
         core.add_imu(t, 0.2 + tiny, 0.2, tiny)
         if t < 1.0:
             core.add_wire(t, 0.2 - tiny)
-        core.add_pressure(t, (0.0, 0.0, 0.0))
+        core.add_pressure(t, hold)
     core.tick(0.5)
     results = core.tick(0.9)["ekf"]
     assert results.rows["wire"].status == "fused"
@@ -89,24 +92,26 @@ def test_a_silent_channel_leaves_the_update():
 
 
 def test_a_slow_tick_uses_every_sample_since_the_last():
-    """One tick after 0.5 s integrates the 50 gyro-rate samples in between, not just one."""
+    """One tick after 0.5 s integrates the 50 gyro-rate samples in between, not just one.
+
+    The kinematic KF: the rate here comes without the pressure that would explain it."""
     weightless = {"accel": SensorSettings(std=1e3), "wire": SensorSettings(use=False, std=1.0)}
-    core = _core(**weightless)
+    core = _core("kf", **weightless)
     for k in range(200):
         t = k * 0.01
         rate = (0.4 if 0.5 <= t < 1.0 else 0.0) + 1e-6 * (k % 7)
         core.add_imu(t, 1e-6 * (k % 5), 0.0, rate)
         core.add_pressure(t, (0.0, 0.0, 0.0))
     core.tick(0.5)
-    fast = _core(**weightless)
+    fast = _core("kf", **weightless)
     for k in range(200):
         t = k * 0.01
         fast.add_imu(t, 1e-6 * (k % 5), 0.0, (0.4 if 0.5 <= t < 1.0 else 0.0) + 1e-6 * (k % 7))
         fast.add_pressure(t, (0.0, 0.0, 0.0))
     fast.tick(0.5)
-    slow_result = core.tick(1.0)["ekf"]
+    slow_result = core.tick(1.0)["kf"]
     for k in range(51, 101):
-        fast_result = fast.tick(k * 0.01)["ekf"]
+        fast_result = fast.tick(k * 0.01)["kf"]
     assert slow_result.x[0] == pytest.approx(fast_result.x[0], rel=1e-9)
     assert slow_result.x[0] > 0.15  # about 0.4 rad/s for 0.5 s
 

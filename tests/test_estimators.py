@@ -81,7 +81,7 @@ def test_ekf_equals_a_linear_kalman_filter_on_a_linear_model():
 def test_rekf_with_zero_d_and_identity_b_equals_the_ekf():
     rng = random.Random(5)
     ekf = EKF(tuning=TUNING)
-    rekf = REKF(tuning=TUNING, rekf=RekfTuning(d_t_scale={"accel": 0.0, "wire": 0.0}))
+    rekf = REKF(tuning=TUNING, rekf=RekfTuning(d_t={"accel": (0.0, 0.0), "wire": (0.0, 0.0)}))
     for k in range(2000):
         dt = 0.001 + 0.12 * rng.random()
         u = (0.0, 0.0, 25 * PSI_TO_PA * (0.5 + 0.5 * math.sin(0.01 * k)))
@@ -97,12 +97,41 @@ def test_rekf_with_zero_d_and_identity_b_equals_the_ekf():
 def test_rekf_with_nonzero_d_uses_the_measurement_in_its_prediction():
     rows = [Row("accel", 0.4, ANGLE, 0.02**2)]
     plain = REKF(tuning=TUNING)
-    robust = REKF(tuning=TUNING, rekf=RekfTuning(d_t_scale={"accel": 1.0}))
+    robust = REKF(tuning=TUNING, rekf=RekfTuning(d_t={"accel": (1.0, 0.0)}))
     plain.predict((0.0, 0.0, 0.0), 0.01, rows)
     robust.predict((0.0, 0.0, 0.0), 0.01, rows)
     assert robust.x[0] > plain.x[0]  # pulled toward z = 0.4 already in eq 3.25
     assert robust.P[0][0] < plain.P[0][0]
     assert is_spd2(robust.P)
+
+
+def test_rekf_prediction_equals_eq_3_25_to_3_27_written_out():
+    """The 2 x 2 Woodbury form against the thesis's equations with full matrices."""
+    rng = np.random.default_rng(29)
+    for trial in range(50):
+        d_rows = {n: tuple(rng.normal(scale=2.0, size=2)) for n in ("accel", "wire", "gyro_rate")}
+        b_t = (np.eye(2) + 0.3 * rng.normal(size=(2, 2))).tolist()
+        est = REKF(tuning=TUNING, rekf=RekfTuning(b_t=b_t, d_t=d_rows),
+                   x=[0.3, -0.2], P=[[2e-3, 1e-4], [1e-4, 5e-2]])
+        rows = _rows(random.Random(trial))
+        dt = 0.02 + 0.1 * rng.random()
+        u = (0.0, 1e4, 1.5e5)
+        p0 = np.array(est.P)
+        est.predict(u, dt, rows)
+        f, f_mat, _ = step((0.3, -0.2), u, dt, NOMINAL)
+        a, b = np.array(f_mat), np.array(b_t)
+        q = np.array(process_noise(dt, TUNING))
+        h = np.array([[1.0, 0.0] if r.index == ANGLE else [0.0, 1.0] for r in rows])
+        d = np.array([d_rows[r.name] for r in rows])
+        r_mat = np.diag([r.r_var for r in rows])
+        z = np.array([r.z for r in rows])
+        r_bar_inv = np.linalg.inv(r_mat + d @ q @ d.T)  # eq 3.27
+        g = b @ q @ d.T @ r_bar_inv
+        x = np.array(f) + g @ (z - h @ np.array(f))  # eq 3.25
+        at = a - g @ h
+        p = at @ p0 @ at.T + b @ (q - q @ d.T @ r_bar_inv @ d @ q) @ b.T  # eq 3.26
+        np.testing.assert_allclose(est.x, x, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(est.P, p, rtol=1e-9, atol=1e-15)
 
 
 def test_ukf_agrees_with_filterpy_given_the_same_model_and_sigma_points():

@@ -55,11 +55,18 @@ class SensorSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
 
 
 def _default_sensors() -> dict[str, SensorSettings]:
+    """The default measurement model: accelerometer and wire angles, the gyro as a rate.
+
+    Tuned on step25 and sine25 over seeds 1-3 (a grid over process noise and the three
+    standard deviations; see the estimation issue's note). The wire's std is large because its
+    friction lag (about 0.1 s), not its noise, dominates its error; the gyro rate is not gated
+    because it is the one row that sees fast motion without lag.
+    """
     return {
         "accel": SensorSettings(std=0.02),
         "gyro": SensorSettings(use=False, std=0.02),
-        "gyro_rate": SensorSettings(std=0.01, gate_nis=math.inf),
-        "wire": SensorSettings(std=0.01),
+        "gyro_rate": SensorSettings(std=0.003, gate_nis=math.inf),
+        "wire": SensorSettings(std=0.08),
     }
 
 

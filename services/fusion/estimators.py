@@ -3,7 +3,9 @@
 State x = (q [rad], q_dot [rad/s]); input u = the measured chamber pressures (p1, p2, p3) [Pa].
 Every estimator has ``predict(u_pa, dt_s, rows)`` and ``update(rows)``, the state ``x`` (2,) and
 covariance ``P`` (2, 2), the process noise ``Q`` (2, 2) of the last step, and keeps
-``x_prior``/``P_prior`` (after predict) and ``x_post``/``P_post`` (after update).
+``x_prior``/``P_prior`` (after predict) and ``x_post``/``P_post`` (after update). ``x`` and
+``P`` are replaced by new lists at every step, never changed in place, so the kept priors and
+posteriors need no copies.
 
 Measurements are scalar rows z = H x + v with H = e_i: angle rows (accelerometer, integrated
 gyro, wire: H = [1 0]) or rate rows (the gyro as a rate: H = [0 1]). Rows are fused one at a
@@ -28,7 +30,7 @@ import msgspec
 
 from model.discretize import step
 from model.parameters import NOMINAL, JointParameters
-from services.fusion.smallmat import Matrix, add, inverse, matmul, sub, symmetrize2, transpose
+from services.fusion.smallmat import Matrix
 
 Vec3 = tuple[float, float, float]
 
@@ -49,7 +51,7 @@ class FilterTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
         P at start (the robot starts at rest near q = 0).
     """
 
-    accel_psd_rad2_per_s3: float = 2.0
+    accel_psd_rad2_per_s3: float = 0.01
     angle_psd_rad2_per_s: float = 1e-6
     initial_angle_var_rad2: float = 1e-3
     initial_rate_var_rad2_per_s2: float = 1e-2
@@ -62,13 +64,13 @@ class RekfTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     ----------
     b_t : (2, 2) list
         Process noise input matrix B_t.
-    d_t_scale : dict
-        Per measurement row name, d such that that row of D_t is d * H (the part of the process
-        noise that the row's observation noise shares). Rows not named get 0.
+    d_t : dict
+        Per measurement row name, that row of D_t (2 numbers): how much of the process noise
+        w_k the row's observation shares. Rows not named have a zero row.
     """
 
     b_t: list[list[float]] = msgspec.field(default_factory=lambda: [[1.0, 0.0], [0.0, 1.0]])
-    d_t_scale: dict[str, float] = {}
+    d_t: dict[str, tuple[float, float]] = {}
 
 
 @dataclass(slots=True)
@@ -126,21 +128,29 @@ class Estimator:
     P: Matrix = field(default_factory=list)
     Q: Matrix = field(default_factory=lambda: [[0.0, 0.0], [0.0, 0.0]])
     rejected_nonfinite: int = 0
+    _q_dt: float = field(default=-1.0, repr=False)
+    _q: Matrix = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         if not self.P:
             self.P = [[self.tuning.initial_angle_var_rad2, 0.0],
                       [0.0, self.tuning.initial_rate_var_rad2_per_s2]]
-        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
-        self.x_post, self.P_post = list(self.x), [list(r) for r in self.P]
+        self.x_prior, self.P_prior = self.x, self.P
+        self.x_post, self.P_post = self.x, self.P
+
+    def process_noise(self, dt_s: float) -> Matrix:
+        """Q for dt_s, cached: the fusion runs at a fixed rate, so dt rarely changes."""
+        if dt_s != self._q_dt:
+            self._q_dt, self._q = dt_s, process_noise(dt_s, self.tuning)
+        return self._q
 
     def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
         """Advance x and P by dt_s under input u_pa (``rows`` only matter to the REKF)."""
         x, f_mat = self._propagate(u_pa, dt_s)
-        self.Q = process_noise(dt_s, self.tuning)
+        self.Q = self.process_noise(dt_s)
         self.P = propagate_covariance(f_mat, self.P, self.Q)  # eq 3.19
         self.x = x
-        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+        self.x_prior, self.P_prior = self.x, self.P
 
     def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
         raise NotImplementedError
@@ -150,7 +160,7 @@ class Estimator:
         results = []
         for row in rows:
             results.append(self._update_row(row))
-        self.x_post, self.P_post = list(self.x), [list(r) for r in self.P]
+        self.x_post, self.P_post = self.x, self.P
         return results
 
     def _update_row(self, row: Row) -> RowResult:
@@ -164,17 +174,25 @@ class Estimator:
         nis = innovation * innovation / s
         if nis > row.gate_nis:
             return RowResult(row.name, "rejected", innovation, s, nis)
-        k0, k1 = p[0][i] / s, p[1][i] / s  # eq 3.20
-        self.x = [self.x[0] + k0 * innovation, self.x[1] + k1 * innovation]  # eq 3.21
-        # eq 3.22 in Joseph form: (I - K H) P (I - K H)^T + K R K^T
-        a = [[1.0 - (k0 if i == 0 else 0.0), -(k0 if i == 1 else 0.0)],
-             [-(k1 if i == 0 else 0.0), 1.0 - (k1 if i == 1 else 0.0)]]  # I - K H
-        apa = propagate_covariance(a, p, ((0.0, 0.0), (0.0, 0.0)))
+        (p00, p01), (p10, p11) = p
         r = row.r_var
-        self.P = symmetrize2([
-            [apa[0][0] + k0 * k0 * r, apa[0][1] + k0 * k1 * r],
-            [apa[1][0] + k1 * k0 * r, apa[1][1] + k1 * k1 * r],
-        ])
+        if i == 0:
+            k0, k1 = p00 / s, p10 / s  # eq 3.20
+            # eq 3.22 in Joseph form, (I - K H) P (I - K H)^T + K R K^T, with I - K H =
+            # [[1 - k0, 0], [-k1, 1]] written out
+            a = 1.0 - k0
+            n00 = a * a * p00 + k0 * k0 * r
+            n01 = a * (p01 - k1 * p00) + k0 * k1 * r
+            n11 = k1 * k1 * p00 - k1 * (p01 + p10) + p11 + k1 * k1 * r
+        else:
+            k0, k1 = p01 / s, p11 / s  # eq 3.20
+            # I - K H = [[1, -k0], [0, 1 - k1]]
+            a = 1.0 - k1
+            n00 = p00 - k0 * (p01 + p10) + k0 * k0 * p11 + k0 * k0 * r
+            n01 = a * (p01 - k0 * p11) + k0 * k1 * r
+            n11 = a * a * p11 + k1 * k1 * r
+        self.x = [self.x[0] + k0 * innovation, self.x[1] + k1 * innovation]  # eq 3.21
+        self.P = [[n00, n01], [n01, n11]]
         return RowResult(row.name, "fused", innovation, s, nis)
 
 
@@ -195,8 +213,8 @@ class EKF(Estimator):
     name = "ekf"
 
     def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
-        x_next, f_mat, _ = step((self.x[0], self.x[1]), u_pa, dt_s, self.joint)
-        return [x_next[0], x_next[1]], [list(f_mat[0]), list(f_mat[1])]
+        x_next, f_mat, _ = step((self.x[0], self.x[1]), u_pa, dt_s, self.joint, False)
+        return [x_next[0], x_next[1]], f_mat
 
 
 @dataclass
@@ -207,33 +225,78 @@ class REKF(EKF):
     rekf: RekfTuning = field(default_factory=RekfTuning)
 
     def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        """Eq 3.25-3.27, evaluated through 2 x 2 matrices only.
+
+        With W = D^T R^-1 D, U = D^T R^-1 H and y = D^T R^-1 (z - H f(x)), the Woodbury
+        identity gives D^T Rbar^-1 = (I + W Q)^-1 D^T R^-1 for Rbar = R + D Q D^T (eq 3.27),
+        so that with S = Q (I + W Q)^-1
+
+            x-  = f(x) + B S y                                    (eq 3.25)
+            P-  = (A - B S U) P (A - B S U)^T + B (Q - S W Q) B^T (eq 3.26)
+
+        whatever the number of rows; R is diagonal (independent sensors).
+        """
         f, f_mat = self._propagate(u_pa, dt_s)
-        q = process_noise(dt_s, self.tuning)
+        q = self.process_noise(dt_s)
         self.Q = q
-        b = self.rekf.b_t
-        used = [r for r in rows or () if math.isfinite(r.z) and r.r_var > 0.0]
-        if not used:  # no z_k: eq 3.25-3.26 reduce to f(x) and A P A^T + B_t Q B_t^T
+        d_t = self.rekf.d_t
+        if not d_t or not any(row.name in d_t for row in rows or ()):
+            # D_t = 0: W = U = y = 0 and S = Q, so eq 3.25-3.26 are f(x), A P A^T + B Q B^T
+            bqb = propagate_covariance(self.rekf.b_t, q, ((0.0, 0.0), (0.0, 0.0)))
             self.x = f
-            self.P = propagate_covariance(f_mat, self.P, matmul(matmul(b, q), transpose(b)))
-            self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+            self.P = propagate_covariance(f_mat, self.P, bqb)
+            self.x_prior, self.P_prior = self.x, self.P
             return
-        m = len(used)
-        h = [[1.0 if r.index == j else 0.0 for j in range(2)] for r in used]
-        scale = self.rekf.d_t_scale
-        d = [[scale.get(r.name, 0.0) * hj for hj in hr] for r, hr in zip(used, h, strict=True)]
-        r_mat = [[used[i].r_var if i == j else 0.0 for j in range(m)] for i in range(m)]
-        q_dt = matmul(q, transpose(d))  # Q D_t^T (2 x m)
-        r_bar_inv = inverse(add(r_mat, matmul(d, q_dt)))  # eq 3.27: Rbar = R + D_t Q D_t^T
-        gain = matmul(matmul(b, q_dt), r_bar_inv)  # B_t Q D_t^T Rbar^-1 (2 x m)
-        hf = [f[r.index] for r in used]
-        residual = [[r.z - hfi] for r, hfi in zip(used, hf, strict=True)]  # z - H f(x)
-        corr = matmul(gain, residual)
-        self.x = [f[0] + corr[0][0], f[1] + corr[1][0]]  # eq 3.25
-        a_tilde = sub(f_mat, matmul(gain, h))  # A - B_t Q D_t^T Rbar^-1 H
-        q_reduced = sub(q, matmul(matmul(q_dt, r_bar_inv), transpose(q_dt)))
-        # eq 3.26: (A - ...) P (A - ...)^T + B_t (Q - Q D_t^T Rbar^-1 D_t Q) B_t^T
-        self.P = propagate_covariance(a_tilde, self.P, matmul(matmul(b, q_reduced), transpose(b)))
-        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+        (b00, b01), (b10, b11) = self.rekf.b_t
+        w00 = w01 = w11 = 0.0
+        u00 = u01 = u10 = u11 = 0.0
+        y0 = y1 = 0.0
+        for row in rows or ():
+            d = d_t.get(row.name)
+            if d is None or not (math.isfinite(row.z) and row.r_var > 0.0):
+                continue
+            inv_r = 1.0 / row.r_var
+            d0, d1 = d[0] * inv_r, d[1] * inv_r  # D_i^T R_i^-1
+            w00 += d0 * d[0]
+            w01 += d0 * d[1]
+            w11 += d1 * d[1]
+            if row.index == 0:
+                u00 += d0
+                u10 += d1
+            else:
+                u01 += d0
+                u11 += d1
+            residual = row.z - f[row.index]  # z - H f(x)
+            y0 += d0 * residual
+            y1 += d1 * residual
+        (q00, q01), (q10, q11) = q
+        # I + W Q and its inverse
+        m00 = 1.0 + w00 * q00 + w01 * q10
+        m01 = w00 * q01 + w01 * q11
+        m10 = w01 * q00 + w11 * q10
+        m11 = 1.0 + w01 * q01 + w11 * q11
+        det = m00 * m11 - m01 * m10
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        # S = Q (I + W Q)^-1, then B S
+        s00, s01 = q00 * i00 + q01 * i10, q00 * i01 + q01 * i11
+        s10, s11 = q10 * i00 + q11 * i10, q10 * i01 + q11 * i11
+        bs00, bs01 = b00 * s00 + b01 * s10, b00 * s01 + b01 * s11
+        bs10, bs11 = b10 * s00 + b11 * s10, b10 * s01 + b11 * s11
+        self.x = [f[0] + bs00 * y0 + bs01 * y1, f[1] + bs10 * y0 + bs11 * y1]  # eq 3.25
+        (a00, a01), (a10, a11) = f_mat
+        at = [[a00 - (bs00 * u00 + bs01 * u10), a01 - (bs00 * u01 + bs01 * u11)],
+              [a10 - (bs10 * u00 + bs11 * u10), a11 - (bs10 * u01 + bs11 * u11)]]
+        # Q - S W Q
+        sw00, sw01 = s00 * w00 + s01 * w01, s00 * w01 + s01 * w11
+        sw10, sw11 = s10 * w00 + s11 * w01, s10 * w01 + s11 * w11
+        qr00 = q00 - (sw00 * q00 + sw01 * q10)
+        qr01 = q01 - (sw00 * q01 + sw01 * q11)
+        qr10 = q10 - (sw10 * q00 + sw11 * q10)
+        qr11 = q11 - (sw10 * q01 + sw11 * q11)
+        bq = propagate_covariance(((b00, b01), (b10, b11)), ((qr00, qr01), (qr10, qr11)),
+                                  ((0.0, 0.0), (0.0, 0.0)))
+        self.P = propagate_covariance(at, self.P, bq)  # eq 3.26
+        self.x_prior, self.P_prior = self.x, self.P
 
 
 @dataclass
@@ -266,7 +329,7 @@ class UKF(Estimator):
         moved = [step((s[0], s[1]), u_pa, dt_s, self.joint)[0] for s in points]
         mean = [sum(w * s[0] for w, s in zip(weights, moved, strict=True)),
                 sum(w * s[1] for w, s in zip(weights, moved, strict=True))]  # eq C.9
-        self.Q = process_noise(dt_s, self.tuning)
+        self.Q = self.process_noise(dt_s)
         p = [[self.Q[0][0], self.Q[0][1]], [self.Q[1][0], self.Q[1][1]]]
         for w, s in zip(weights, moved, strict=True):  # eq C.10
             d0, d1 = s[0] - mean[0], s[1] - mean[1]
@@ -275,7 +338,7 @@ class UKF(Estimator):
             p[1][1] += w * d1 * d1
         p[1][0] = p[0][1]
         self.x, self.P = mean, p
-        self.x_prior, self.P_prior = list(self.x), [list(r) for r in self.P]
+        self.x_prior, self.P_prior = self.x, self.P
 
 
 ESTIMATORS: dict[str, type[Estimator]] = {
