@@ -1,0 +1,84 @@
+"""``softfuse eval`` and ``softfuse bench`` on short scenario files of the benchmark's format."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from orchestration.bench_command import bench_steps
+from orchestration.evaluation import ClosedLoopNotAvailable, evaluate
+from sim.scenario import default_scenarios_path, load_scenarios
+
+
+@pytest.fixture(scope="module")
+def short_file(tmp_path_factory):
+    """The benchmark with 20 s scenarios and seed 7: other numbers, same format."""
+    text = default_scenarios_path().read_text()
+    text = text.replace("seed = 1", "seed = 7").replace("duration_s = 60.0", "duration_s = 20.0")
+    path = tmp_path_factory.mktemp("sc") / "short.toml"
+    path.write_text(text)
+    return path
+
+
+def test_evaluation_is_deterministic_per_seed(short_file):
+    scenario = load_scenarios(short_file)["sine25"]
+    a = evaluate(scenario, ["rekf", "kf"])
+    b = evaluate(scenario, ["rekf", "kf"])
+    assert a.rmse_deg == b.rmse_deg
+
+
+@pytest.fixture(scope="module")
+def other_seed_file(tmp_path_factory):
+    """The benchmark as it is, but seed 7: a realisation the tuning never saw."""
+    text = default_scenarios_path().read_text().replace("seed = 1", "seed = 7")
+    path = tmp_path_factory.mktemp("sc") / "seed7.toml"
+    path.write_text(text)
+    return path
+
+
+def test_fusion_beats_every_single_sensor(other_seed_file):
+    scenarios = load_scenarios(other_seed_file)
+    for name in ("step25", "sine25"):
+        result = evaluate(scenarios[name], ["rekf", "ekf", "ukf", "kf"])
+        assert not result.diverged
+        for sensor in ("accel", "gyro", "wire"):
+            assert result.rmse_deg["rekf"] < result.rmse_deg[sensor], (name, sensor)
+        assert result.rmse_deg["rekf"] < result.rmse_deg["kf"]  # the model helps
+
+
+def test_closed_loop_scenarios_say_they_wait_for_the_controller():
+    with pytest.raises(ClosedLoopNotAvailable, match="control issue"):
+        evaluate(load_scenarios()["lqg_slow"], ["rekf"])
+
+
+def test_eval_command_json(short_file):
+    out = subprocess.run(
+        [sys.executable, "-m", "orchestration.cli", "eval", "sine25", "lqg_slow", "--scenarios",
+         str(short_file), "--estimator", "rekf", "--estimator", "kf", "--json"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    data = json.loads(out.stdout)
+    (row,) = data["scenarios"]
+    assert row["name"] == "sine25"
+    assert set(row["rmse_deg"]) == {"rekf", "kf", "accel", "gyro", "wire"}
+    assert set(row["rmse_mocap_deg"]) == set(row["rmse_deg"])
+    assert row["diverged"] == []
+    assert data["skipped"][0]["name"] == "lqg_slow"
+
+
+def test_eval_command_rejects_unknown_names(short_file):
+    out = subprocess.run(
+        [sys.executable, "-m", "orchestration.cli", "eval", "nosuch", "--scenarios",
+         str(short_file)], capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 2 and "no scenario 'nosuch'" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_bench_reports_every_estimator():
+    steps = bench_steps(200)
+    assert set(steps) == {"rekf", "ekf", "ukf", "filterpy_ekf"}
+    assert all(v > 0 for v in steps.values())

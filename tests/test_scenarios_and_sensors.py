@@ -1,0 +1,133 @@
+"""The benchmark scenario file and the simulated sensors."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.parameters import NOMINAL, PSI_TO_PA
+from services.imu.angles import ImuAngleTracker
+from services.runtime.config import ConfigError
+from sim.plant import PneumaticLag, Plant
+from sim.scenario import default_scenarios_path, load_scenarios, sweep_names
+from sim.sensors import SensorSuite, TrueState
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "bench" / "scenarios.toml"
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="../shared/bench/scenarios.toml is not here")
+def test_shipped_scenarios_are_identical_to_the_yardstick():
+    assert default_scenarios_path().read_bytes() == SHARED.read_bytes()
+
+
+def test_scenarios_merge_defaults_and_expand_the_sweep():
+    scenarios = load_scenarios()
+    step = scenarios["step25"]
+    assert step.waveform == "square" and step.amplitude_psi == 25.0
+    assert step.truth.stiffness_scale == 1.10 and step.imu.tip_mount_yaw_deg == 12.0
+    assert step.timing.clock_offset_s == {"pi-low": 0.0005, "mocap": 0.0015}
+    assert scenarios["sine25_slow_loop"].fusion_rate_hz == 8.13
+    cells = sweep_names(scenarios, "limits")
+    assert len(cells) == 24
+    cell = scenarios["limits[amplitude_psi=35,frequency_hz=0.5]"]
+    assert cell.duration_s == 40.0 and cell.amplitude_psi == 35.0 and cell.frequency_hz == 0.5
+    assert scenarios["wire_stuck"].faults[0].for_s == 5.0
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (("[defaults.imu]", "[defaults.imu]\naccel_bias_mps2 = 0.1"), "step25: imu.accel_bias_mps2"),
+        (("[defaults.wire]", "[defaults.wire]\nlag = 0.1"), "step25: wire.lag"),
+        (("format = 1", "format = 2"), "format"),
+        (('kind = "stuck"', 'kind = "melted"'), "wire_stuck: faults[0].kind"),
+    ],
+)
+def test_an_unknown_key_or_value_is_an_error_naming_it(tmp_path, edit, field):
+    text = default_scenarios_path().read_text().replace(*edit, 1)
+    path = tmp_path / "scenarios.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_scenarios(path)
+    assert info.value.field == field
+    assert info.value.source == str(path)
+
+
+def _run(name: str, seconds: float, seed_file: str | None = None):
+    scenario = load_scenarios(seed_file)[name]
+    joint = NOMINAL.scaled(stiffness=1.1, damping=0.85, alpha=0.95)
+    plant = Plant(joint, PneumaticLag())
+    suite = SensorSuite(scenario, joint)
+    return scenario, plant, suite
+
+
+def _truth(plant: Plant) -> TrueState:
+    return TrueState(plant.t_s, plant.x[0], plant.x[1], plant.qdd_rps2, plant.pressure_pa)
+
+
+def test_imu_angle_reads_the_bend_scaled_by_the_mount_yaw():
+    """A static bend: after rest alignment the accel angle reads about q cos(12 deg)."""
+    scenario, plant, suite = _run("step25", 0)
+    tracker = ImuAngleTracker(calibration_s=2.0)
+    angles = []
+    for k in range(1200):  # 12 s: 3 s of rest, then 25 psi held
+        t = k / scenario.imu.rate_hz
+        command = 25 * PSI_TO_PA if t >= 3.0 else 0.0
+        plant.advance(t - plant.t_s, (0.0, 0.0, command))
+        r = suite.imu.read(k, _truth(plant))
+        if r is None:
+            continue
+        a = tracker.update(r.t_stamp_s, r.accel_base_mps2, r.gyro_base_rps, r.accel_tip_mps2,
+                           r.gyro_tip_rps)
+        if t > 11.0:
+            angles.append(a.theta_accel_rad)
+    q = plant.x[0]
+    assert q > 0.4
+    ratio = float(np.median(angles)) / q
+    assert ratio == pytest.approx(math.cos(math.radians(12.0)), abs=0.01)
+    assert abs(tracker.accel_offset_rad - math.radians(1.0)) < 0.005  # the misalignment
+    assert abs(tracker.gyro_bias_rps - 0.0009 * math.cos(math.radians(12))) < 0.0005
+
+
+def test_wire_lags_the_truth_by_its_time_constant():
+    scenario, plant, suite = _run("step25", 0)
+    readings = []
+    for k in range(700):
+        t = k / scenario.wire.rate_hz
+        plant.advance(t - plant.t_s, (0.0, 0.0, 25 * PSI_TO_PA if t >= 3.0 else 0.0))
+        r = suite.wire.read(k, _truth(plant))
+        if r is not None:
+            readings.append((t, (r.l1_m - r.l2_m) / (2 * scenario.wire.radial_distance_m),
+                             plant.x[0]))
+    t, wire, truth = map(np.array, zip(*readings, strict=True))
+    rising = (t > 3.2) & (t < 4.0)
+    assert np.mean(wire[rising] - truth[rising]) < -0.01  # behind while the bend grows
+    settled = t > 6.5
+    assert np.abs(wire[settled] - truth[settled]).mean() < 0.01
+
+
+def test_sensor_streams_are_deterministic_per_seed():
+    def first_samples():
+        scenario, plant, suite = _run("sine25", 0)
+        out = []
+        for k in range(50):
+            out.append(suite.imu.read(k, _truth(plant)))
+        return out
+
+    a, b = first_samples(), first_samples()
+    assert a == b
+    assert any(x is None for x in a) or len(a) == 50
+
+
+def test_timestamps_carry_jitter_and_host_offsets():
+    scenario, plant, suite = _run("sine25", 0)
+    stamps = [suite.mocap.stream.stamp_s(k) - suite.mocap.stream.time_s(k) for k in range(2000)]
+    assert np.mean(stamps) == pytest.approx(0.0015, abs=1e-4)  # mocap's clock offset
+    assert np.std(stamps) == pytest.approx(0.0005, rel=0.1)  # jitter
+    imu = [suite.imu.stream.stamp_s(k) - suite.imu.stream.time_s(k) for k in range(2000)]
+    assert np.mean(imu) == pytest.approx(0.0, abs=1e-4)  # pi-high is the reference
+    dropped = np.mean(suite.imu.stream.dropped)
+    assert dropped == pytest.approx(0.005, abs=0.004)
