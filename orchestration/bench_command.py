@@ -53,10 +53,13 @@ class PccFilterpyEKF(ExtendedKalmanFilter):
         self.x = np.array([[x_next[0]], [x_next[1]]])
 
 
-def bench_steps(n: int = 20000) -> dict[str, float]:
+def bench_steps(n: int = 20000, rounds: int = 5) -> dict[str, float]:
+    """Median step time of each estimator; the estimators take turns over ``rounds`` rounds
+    and the best round's median is kept, so that a burst of load on the machine does not
+    land on one estimator alone."""
     settings = FusionSettings()
-    out = {}
     rows = [_rows(k) for k in range(64)]
+    steps = {}
     for name in ("rekf", "ekf", "ukf"):
         cls = ESTIMATORS[name]
         if cls is REKF:
@@ -69,7 +72,7 @@ def bench_steps(n: int = 20000) -> dict[str, float]:
             est.predict(U, DT, r)
             est.update(r)
 
-        out[name] = _median_us(one, n)
+        steps[name] = one
     fp = PccFilterpyEKF(dim_x=2, dim_z=3)
     fp.x = np.array([[0.3], [0.0]])
     fp.P = np.diag([1e-3, 1e-2])
@@ -82,8 +85,13 @@ def bench_steps(n: int = 20000) -> dict[str, float]:
         fp.predict()
         fp.update(zs[k % 64], lambda _x: h, lambda x: h @ x)
 
-    out["filterpy_ekf"] = _median_us(one_fp, max(n // 4, 1000))
-    return out
+    steps["filterpy_ekf"] = one_fp
+    best = {name: float("inf") for name in steps}
+    per_round = max(n // rounds, 200)
+    for _ in range(rounds):
+        for name, fn in steps.items():
+            best[name] = min(best[name], _median_us(fn, per_round))
+    return best
 
 
 def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",)) -> float:

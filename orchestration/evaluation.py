@@ -108,12 +108,13 @@ def evaluate(
     nis_sum: dict[str, dict[str, float]] = {name: {} for name in estimators}
     nis_n: dict[str, dict[str, int]] = {name: {} for name in estimators}
 
+    def command(t_s: float) -> tuple[float, float, float]:
+        return (0.0, 0.0, pressure_waveform_pa(t_s, scenario.waveform, amplitude_pa,
+                                               scenario.frequency_hz, scenario.rest_s))
+
     def advance_to(t_s: float) -> None:
-        while plant.t_s < t_s - 1e-12:
-            h = min(plant.substep_s, t_s - plant.t_s)
-            command = pressure_waveform_pa(plant.t_s, scenario.waveform, amplitude_pa,
-                                           scenario.frequency_hz, scenario.rest_s)
-            plant.advance(h, (0.0, 0.0, command))
+        if plant.t_s < t_s - 1e-12:
+            plant.advance(t_s - plant.t_s, command)
 
     for t_s, _, kind, k in events:
         if t_s > scenario.duration_s:
@@ -122,7 +123,8 @@ def evaluate(
         if truth_t[-1] < t_s:
             truth_t.append(t_s)
             truth_q.append(plant.x[0])
-        state = TrueState(t_s, plant.x[0], plant.x[1], plant.qdd_rps2, plant.pressure_pa)
+        qdd = plant.qdd_rps2 if kind == "imu" else math.nan  # only the IMUs feel acceleration
+        state = TrueState(t_s, plant.x[0], plant.x[1], qdd, plant.pressure_pa)
         if kind == "imu":
             r = suite.imu.read(k, state)
             if r is None:

@@ -11,7 +11,7 @@ import pytest
 from model.parameters import NOMINAL, PSI_TO_PA
 from services.imu.angles import ImuAngleTracker
 from services.runtime.config import ConfigError
-from sim.plant import PneumaticLag, Plant
+from sim.plant import Plant, PneumaticLag
 from sim.scenario import default_scenarios_path, load_scenarios, sweep_names
 from sim.sensors import SensorSuite, TrueState
 
@@ -40,7 +40,8 @@ def test_scenarios_merge_defaults_and_expand_the_sweep():
 @pytest.mark.parametrize(
     ("edit", "field"),
     [
-        (("[defaults.imu]", "[defaults.imu]\naccel_bias_mps2 = 0.1"), "step25: imu.accel_bias_mps2"),
+        (("[defaults.imu]", "[defaults.imu]\naccel_bias_mps2 = 0.1"),
+         "step25: imu.accel_bias_mps2"),
         (("[defaults.wire]", "[defaults.wire]\nlag = 0.1"), "step25: wire.lag"),
         (("format = 1", "format = 2"), "format"),
         (('kind = "stuck"', 'kind = "melted"'), "wire_stuck: faults[0].kind"),

@@ -156,44 +156,53 @@ class Estimator:
         raise NotImplementedError
 
     def update(self, rows: list[Row]) -> list[RowResult]:
-        """Fuse the rows one by one (eq 3.20-3.22 in Joseph form); gate each on its NIS."""
+        """Fuse the rows one by one (eq 3.20-3.22 in Joseph form); gate each on its NIS.
+
+        x and P stay in local variables across the rows (P symmetric: p01 = p10) and are
+        written back once; a non-finite row is rejected and counted, never fused.
+        """
         results = []
+        x0, x1 = self.x
+        (p00, p01), (_, p11) = self.P
+        isfinite = math.isfinite
         for row in rows:
-            results.append(self._update_row(row))
+            i, z, r = row.index, row.z, row.r_var
+            pii = p00 if i == 0 else p11
+            if not (isfinite(z) and isfinite(r) and r > 0.0):
+                self.rejected_nonfinite += 1
+                results.append(RowResult(row.name, "rejected", 0.0, pii + max(r, 0.0), 0.0))
+                continue
+            innovation = z - (x0 if i == 0 else x1)  # z - h(x_prior), h(x) = H x
+            s = pii + r  # H P H^T + R
+            nis = innovation * innovation / s
+            if nis > row.gate_nis:
+                results.append(RowResult(row.name, "rejected", innovation, s, nis))
+                continue
+            if i == 0:
+                k0, k1 = p00 / s, p01 / s  # eq 3.20
+                # eq 3.22 in Joseph form, (I - K H) P (I - K H)^T + K R K^T, with
+                # I - K H = [[1 - k0, 0], [-k1, 1]] written out
+                a = 1.0 - k0
+                p00, p01, p11 = (
+                    a * a * p00 + k0 * k0 * r,
+                    a * (p01 - k1 * p00) + k0 * k1 * r,
+                    k1 * k1 * p00 - 2.0 * k1 * p01 + p11 + k1 * k1 * r,
+                )
+            else:
+                k0, k1 = p01 / s, p11 / s  # eq 3.20
+                # I - K H = [[1, -k0], [0, 1 - k1]]
+                a = 1.0 - k1
+                p00, p01, p11 = (
+                    p00 - 2.0 * k0 * p01 + k0 * k0 * p11 + k0 * k0 * r,
+                    a * (p01 - k0 * p11) + k0 * k1 * r,
+                    a * a * p11 + k1 * k1 * r,
+                )
+            x0, x1 = x0 + k0 * innovation, x1 + k1 * innovation  # eq 3.21
+            results.append(RowResult(row.name, "fused", innovation, s, nis))
+        self.x = [x0, x1]
+        self.P = [[p00, p01], [p01, p11]]
         self.x_post, self.P_post = self.x, self.P
         return results
-
-    def _update_row(self, row: Row) -> RowResult:
-        i = row.index
-        p = self.P
-        if not (math.isfinite(row.z) and math.isfinite(row.r_var) and row.r_var > 0.0):
-            self.rejected_nonfinite += 1
-            return RowResult(row.name, "rejected", 0.0, p[i][i] + max(row.r_var, 0.0), 0.0)
-        innovation = row.z - self.x[i]  # z - h(x_prior), h(x) = H x
-        s = p[i][i] + row.r_var  # H P H^T + R
-        nis = innovation * innovation / s
-        if nis > row.gate_nis:
-            return RowResult(row.name, "rejected", innovation, s, nis)
-        (p00, p01), (p10, p11) = p
-        r = row.r_var
-        if i == 0:
-            k0, k1 = p00 / s, p10 / s  # eq 3.20
-            # eq 3.22 in Joseph form, (I - K H) P (I - K H)^T + K R K^T, with I - K H =
-            # [[1 - k0, 0], [-k1, 1]] written out
-            a = 1.0 - k0
-            n00 = a * a * p00 + k0 * k0 * r
-            n01 = a * (p01 - k1 * p00) + k0 * k1 * r
-            n11 = k1 * k1 * p00 - k1 * (p01 + p10) + p11 + k1 * k1 * r
-        else:
-            k0, k1 = p01 / s, p11 / s  # eq 3.20
-            # I - K H = [[1, -k0], [0, 1 - k1]]
-            a = 1.0 - k1
-            n00 = p00 - k0 * (p01 + p10) + k0 * k0 * p11 + k0 * k0 * r
-            n01 = a * (p01 - k0 * p11) + k0 * k1 * r
-            n11 = a * a * p11 + k1 * k1 * r
-        self.x = [self.x[0] + k0 * innovation, self.x[1] + k1 * innovation]  # eq 3.21
-        self.P = [[n00, n01], [n01, n11]]
-        return RowResult(row.name, "fused", innovation, s, nis)
 
 
 @dataclass
@@ -223,6 +232,8 @@ class REKF(EKF):
 
     name = "rekf"
     rekf: RekfTuning = field(default_factory=RekfTuning)
+    _bqb_dt: float = field(default=-1.0, repr=False)
+    _bqb: Matrix = field(default_factory=list, repr=False)
 
     def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
         """Eq 3.25-3.27, evaluated through 2 x 2 matrices only.
@@ -242,7 +253,10 @@ class REKF(EKF):
         d_t = self.rekf.d_t
         if not d_t or not any(row.name in d_t for row in rows or ()):
             # D_t = 0: W = U = y = 0 and S = Q, so eq 3.25-3.26 are f(x), A P A^T + B Q B^T
-            bqb = propagate_covariance(self.rekf.b_t, q, ((0.0, 0.0), (0.0, 0.0)))
+            if dt_s != self._bqb_dt:
+                self._bqb_dt = dt_s
+                self._bqb = propagate_covariance(self.rekf.b_t, q, ((0.0, 0.0), (0.0, 0.0)))
+            bqb = self._bqb
             self.x = f
             self.P = propagate_covariance(f_mat, self.P, bqb)
             self.x_prior, self.P_prior = self.x, self.P
