@@ -132,3 +132,31 @@ def test_timestamps_carry_jitter_and_host_offsets():
     assert np.mean(imu) == pytest.approx(0.0, abs=1e-4)  # pi-high is the reference
     dropped = np.mean(suite.imu.stream.dropped)
     assert dropped == pytest.approx(0.005, abs=0.004)
+
+
+def test_plant_integrates_eq_3_9_accurately():
+    """RK4 at 1 kHz against DOP853 at tight tolerance, with the chamber pressure held."""
+    import scipy.integrate
+
+    from model.dynamics import dynamics
+
+    plant = Plant(NOMINAL, PneumaticLag())
+    u = (0.0, 0.0, 25 * PSI_TO_PA)
+    plant.pressure_pa = u
+    plant.advance(3.0, u)
+    sol = scipy.integrate.solve_ivp(lambda _t, y: dynamics((y[0], y[1]), u, NOMINAL), (0, 3),
+                                    [0.0, 0.0], method="DOP853", rtol=1e-12, atol=1e-13)
+    assert plant.x[0] == pytest.approx(sol.y[0, -1], abs=1e-9)
+    assert plant.x[1] == pytest.approx(sol.y[1, -1], abs=1e-9)
+    assert plant.t_s == pytest.approx(3.0)
+
+
+def test_pneumatic_lag_is_slower_deflating():
+    lag = PneumaticLag(inflate_tau_s=0.08, deflate_tau_s=0.35)
+    up = lag.advance((0.0, 0.0, 0.0), (0.0, 0.0, 1e5), 0.08)[2]
+    down = lag.advance((0.0, 0.0, 1e5), (0.0, 0.0, 0.0), 0.35)[2]
+    assert up == pytest.approx(1e5 * (1 - math.exp(-1)))
+    assert down == pytest.approx(1e5 * math.exp(-1))
+    plant = Plant(NOMINAL, lag)
+    plant.advance(0.08, (0.0, 0.0, 1e5))
+    assert plant.pressure_pa[2] == pytest.approx(up, rel=1e-9)
