@@ -173,9 +173,14 @@ def _series(expr: sp.Expr, q: sp.Symbol, q_max: float) -> sp.Expr:
     raise ValueError(f"no series of order < {MAX_SERIES_ORDER} reaches the tolerance at {q_max}")
 
 
+#: the combined functions switch at this |q|: a shorter series, at the price of about 1e-12
+#: relative error of the closed-form M' and M'' just above it (measured against mpmath)
+Q_SERIES_COMBINED = 0.5
+
+
 def _combined(name: str, members: tuple[str, ...], exprs: dict, q: sp.Symbol) -> list[str]:
     """One function returning several terms: one branch, common subexpressions shared."""
-    q_max = max(Q_SERIES.get(n, Q_SERIES_DEFAULT) for n in members)
+    q_max = Q_SERIES_COMBINED
     q2 = sp.Symbol("q2")
     series = [_series(exprs[n], q, q_max) for n in members]
     series = [sp.horner(sp.expand(e), wrt=q).subs(q**2, q2) for e in series]

@@ -25,8 +25,9 @@ from __future__ import annotations
 import cmath
 import math
 
-from model.dynamics import Mat2, Vec2, Vec3, jacobians
+from model.dynamics import BENDING_ROW, Mat2, Vec2, Vec3, jacobians
 from model.parameters import JointParameters
+from model.pcc_generated import joint_terms
 
 _SMALL_D = 1e-3  # below this |d| the divided difference uses its Taylor series
 _SMALL_Z = 0.05  # below this |z| the complex phi_0 uses its power series
@@ -166,3 +167,48 @@ def step(
     b1, b2, b3 = b_row
     gamma = ((g1 * b1, g1 * b2, g1 * b3), (g2 * b1, g2 * b2, g2 * b3))
     return x_next, f_matrix, gamma
+
+
+def predict_state(
+    q: float, qd: float, u_pa: Vec3, dt_s: float, p: JointParameters
+) -> tuple[float, float, float, float, float, float]:
+    """``step`` without the input Jacobian, flattened for the filters' hot path.
+
+    Returns
+    -------
+    tuple of 6 floats
+        (q_next, qd_next, F00, F01, F10, F11): the same numbers as ``step`` (tested), with
+        eq 3.9's Jacobian (model.dynamics.jacobians) and exp/phi1 written out in one function.
+    """
+    ml2 = p.mass_kg * p.length_m * p.length_m
+    mgl = p.mass_kg * p.gravity_mps2 * p.length_m
+    s_m, s_mq, s_mqq, s_g, s_gq = joint_terms(q)
+    inv_m = 1.0 / (0.25 * p.izz_kgm2 + ml2 * s_m)
+    m_q = ml2 * s_mq
+    r1, r2, r3 = BENDING_ROW
+    tau = p.alpha_nm_per_pa * (r1 * u_pa[0] + r2 * u_pa[1] + r3 * u_pa[2])  # eq 3.2-3.3
+    k = p.stiffness_nm_per_rad
+    qdd = (-0.5 * m_q * qd * qd - mgl * s_g - k * q - p.damping_nms_per_rad * qd + tau) * inv_m
+    a21 = (-0.5 * ml2 * s_mqq * qd * qd - mgl * s_gq - k - m_q * qdd) * inv_m  # eq 3.14
+    a22 = (-m_q * qd - p.damping_nms_per_rad) * inv_m  # eq 3.15
+    # Z = A dt = [[0, dt], [a21 dt, a22 dt]]: s = a22 dt / 2, N = Z - s I
+    z21, z22 = a21 * dt_s, a22 * dt_s
+    s = 0.5 * z22
+    disc = s * s + dt_s * z21
+    if disc <= _SMALL_D * _SMALL_D:  # complex or repeated eigenvalues: the general path
+        (e00, e01), (e10, e11) = expm2(((0.0, dt_s), (z21, z22)))
+        (c00, c01), (c10, c11) = phi1_2(((0.0, dt_s), (z21, z22)))
+    else:
+        d = math.sqrt(disc)
+        es = math.exp(s)
+        ed = math.exp(d)
+        e0, e1 = es * 0.5 * (ed + 1.0 / ed), es * 0.5 * (ed - 1.0 / ed) / d
+        plus, minus = _phi0_real(s + d), _phi0_real(s - d)
+        c0, c1 = 0.5 * (plus + minus), (plus - minus) / (2.0 * d)
+        e00, e01, e10, e11 = e0 - e1 * s, e1 * dt_s, e1 * z21, e0 + e1 * s
+        c00, c01, c10, c11 = c0 - c1 * s, c1 * dt_s, c1 * z21, c0 + c1 * s
+    return (
+        q + dt_s * (c00 * qd + c01 * qdd),
+        qd + dt_s * (c10 * qd + c11 * qdd),
+        e00, e01, e10, e11,
+    )

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import socket
+import time
+from collections.abc import Callable
 
 import pytest
 
@@ -25,3 +27,13 @@ def peer(listen: list[str] | None = None, connect: list[str] | None = None) -> Z
     return ZenohSettings(
         mode="peer", listen=listen or [], connect=connect or [], multicast_scouting=False
     )
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """Poll ``predicate`` every 10 ms until it holds or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False

@@ -34,13 +34,13 @@ B = np.array([[0.0], [2e-5]])
 class LinearEKF(EKF):
     """The EKF on a linear model x' = A x + B p3: its step is exact, its Jacobian exp(A dt)."""
 
-    def _propagate(self, u_pa, dt_s):
+    def transition(self, u_pa, dt_s):
         aug = np.zeros((3, 3))
         aug[:2, :2] = A * dt_s
         aug[:2, 2:] = B * dt_s
         e = scipy.linalg.expm(aug)
         x = e[:2, :2] @ np.array(self.x) + e[:2, 2] * u_pa[2]
-        return [float(x[0]), float(x[1])], e[:2, :2].tolist()
+        return float(x[0]), float(x[1]), *e[:2, :2].ravel().tolist()
 
 
 def _rows(rng: random.Random, with_rate: bool = True) -> list[Row]:

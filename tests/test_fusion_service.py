@@ -8,8 +8,9 @@ import threading
 import time
 
 import zenoh
-from test_integration_processes import HealthWatch, _spawn, _stop, _wait
+from test_integration_processes import HealthWatch, _spawn, _stop
 
+from conftest import wait_until
 from model.dynamics import static_torque_balance
 from model.parameters import NOMINAL
 from orchestration.supervisor import wait_for_tcp
@@ -57,7 +58,7 @@ def test_fusion_service_estimates_and_drops_a_silent_sensor(endpoint):
             ]
             pubs = {k: session.declare_publisher(keys.full_key(ROBOT, k)) for k in
                     (keys.IMU_ANGLES, keys.WIRE_SAMPLE, keys.VALVES_MEASURED)}
-            assert _wait(lambda: watch.get("fusion") is not None, 10.0)
+            assert wait_until(lambda: watch.get("fusion") is not None, 10.0)
             rng = random.Random(1)
             theta = 0.3
             # the chamber pressure that holds the joint at theta (eq 3.1 at rest)

@@ -17,6 +17,7 @@ import time
 import pytest
 import zenoh
 
+from conftest import wait_until
 from orchestration.supervisor import wait_for_tcp
 from schemas import Health, SchemaError, decode, keys
 from services.runtime.config import ZenohSettings
@@ -59,15 +60,6 @@ class HealthWatch:
             return self.latest.get(service)
 
 
-def _wait(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def test_two_services_over_a_router(endpoint):
     router = _spawn("router", "--listen", endpoint)
     procs = [router]
@@ -81,10 +73,10 @@ def test_two_services_over_a_router(endpoint):
         settings = ZenohSettings(mode="client", connect=[endpoint])
         with open_session(settings) as session:
             sub = session.declare_subscriber(f"softfuse/{ROBOT}/health/*", watch.on_sample)
-            assert _wait(lambda: watch.get("monitor") is not None, 10.0), "monitor silent"
+            assert wait_until(lambda: watch.get("monitor") is not None, 10.0), "monitor silent"
             plant = _spawn("run", "plant", *common, "--set", "rate_hz=100")
             procs.append(plant)
-            assert _wait(lambda: watch.get("plant") is not None, 10.0), "plant silent"
+            assert wait_until(lambda: watch.get("plant") is not None, 10.0), "plant silent"
             truth_key = keys.full_key(ROBOT, keys.SIM_TRUTH)
             injector = session.declare_publisher(truth_key)
             injected = 0
@@ -105,7 +97,7 @@ def test_two_services_over_a_router(endpoint):
                 h = watch.get("monitor")
                 return h is not None and h.received.get(truth_key, 0) >= sent
 
-            assert _wait(monitor_caught_up, 5.0), "monitor never received everything"
+            assert wait_until(monitor_caught_up, 5.0), "monitor never received everything"
             final_monitor = watch.get("monitor")
             sub.undeclare()
 

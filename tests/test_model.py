@@ -53,12 +53,14 @@ def test_generated_functions_match_high_precision(derived, name):
         assert got == pytest.approx(exact, rel=1e-12, abs=1e-15), (name, value)
 
 
-def test_joint_terms_equal_the_single_functions():
-    names = derive_pcc.JOINT_TERMS
-    for q in Q_GRID:
-        together = pcc_generated.joint_terms(q)
+@pytest.mark.parametrize("combined", sorted(derive_pcc.COMBINED))
+def test_combined_terms_equal_the_single_functions(combined):
+    """They switch to the closed form earlier (|q| >= 0.5), where M'' is good to ~1e-12."""
+    names = derive_pcc.COMBINED[combined]
+    for q in Q_GRID + [0.6, -0.75, 0.9]:
+        together = getattr(pcc_generated, combined)(q)
         for name, value in zip(names, together, strict=True):
-            assert value == pytest.approx(getattr(pcc_generated, name)(q), rel=1e-13, abs=1e-16)
+            assert value == pytest.approx(getattr(pcc_generated, name)(q), rel=1e-11, abs=1e-16)
 
 
 def test_series_and_closed_form_meet_at_the_switch():
@@ -266,3 +268,16 @@ def test_parameters_reject_nonsense():
     scaled = P.scaled(stiffness=1.1, damping=0.85, alpha=0.95)
     assert scaled.stiffness_nm_per_rad == pytest.approx(1.1 * P.stiffness_nm_per_rad)
     assert P.alpha_nm_per_pa == pytest.approx(1.2634e-6)
+
+
+@pytest.mark.parametrize("q", [0.0, 1e-8, 0.3, -0.9, 1.5])
+@pytest.mark.parametrize("qd", [0.0, 1.2])
+@pytest.mark.parametrize("dt", [0.001, 0.01, 0.125])
+def test_flat_prediction_equals_step(q, qd, dt):
+    from model.discretize import predict_state
+
+    u = (1000.0, 0.0, 150000.0)
+    x_next, f, _ = step((q, qd), u, dt, P)
+    flat = predict_state(q, qd, u, dt, P)
+    np.testing.assert_allclose(flat[:2], x_next, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(flat[2:], np.array(f).ravel(), rtol=1e-13, atol=1e-15)

@@ -8,7 +8,7 @@ import time
 import pytest
 import zenoh
 
-from conftest import peer
+from conftest import peer, wait_until
 from schemas import Health, SimTruth, encode, keys
 from services.runtime import ConfigError, MessageStats, Node, RateLoop, load_config, open_session
 from services.runtime.config import load_params, parse_assignment
@@ -145,15 +145,6 @@ def test_stats_count_sequence_gaps():
     assert snap["dropped"]["k"] == 2 + 2  # 3, 4 and 8, 9
 
 
-def _wait_for(predicate, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_typed_pubsub_drops_and_counts_garbage(endpoint):
     """Two nodes on real Zenoh sessions (peer, loopback, scouting off)."""
     with open_session(peer(listen=[endpoint])) as s1, open_session(peer(connect=[endpoint])) as s2:
@@ -170,7 +161,7 @@ def test_typed_pubsub_drops_and_counts_garbage(endpoint):
             if i % 10 == 0:
                 raw.put(b"\xc1garbage")
                 raw.put(encode(Health(t_ns=1, service="x", host="h", pid=1, uptime_s=0.0)))
-        assert _wait_for(lambda: len(got) == 50)
+        assert wait_until(lambda: len(got) == 50)
         health = receiver.health()
         key = keys.full_key("t1", keys.SIM_TRUTH)
         assert health.received[key] == 50
@@ -200,7 +191,7 @@ def test_handler_exception_is_counted_and_subscription_survives(endpoint):
         for i in range(10):
             pub.put(SimTruth(t_ns=i, theta_rad=0.0, omega_rps=0.0, alpha_rps2=0.0,
                              pressure_pa=(0.0, 0.0, 0.0), command_pa=(0.0, 0.0, 0.0)))
-        assert _wait_for(lambda: len(seen) == 10)
+        assert wait_until(lambda: len(seen) == 10)
         assert receiver.stats.handler_errors == 1
         assert "bug in the handler" in receiver.stats.last_error
         sender.close()
@@ -223,8 +214,8 @@ def test_liveliness_token_is_declared_and_withdrawn(endpoint):
         )
         time.sleep(0.3)
         node = Node(s1, "svc", "t4", "here")
-        assert _wait_for(lambda: any(k == zenoh.SampleKind.PUT for _, k in events))
+        assert wait_until(lambda: any(k == zenoh.SampleKind.PUT for _, k in events))
         node.close()
-        assert _wait_for(lambda: any(k == zenoh.SampleKind.DELETE for _, k in events))
+        assert wait_until(lambda: any(k == zenoh.SampleKind.DELETE for _, k in events))
         assert events[0][0] == "softfuse/t4/alive/svc"
         watcher.undeclare()

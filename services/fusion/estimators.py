@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import msgspec
 
-from model.discretize import step
+from model.discretize import predict_state, step
 from model.parameters import NOMINAL, JointParameters
 from services.fusion.smallmat import Matrix
 
@@ -221,9 +221,31 @@ class EKF(Estimator):
 
     name = "ekf"
 
+    def transition(
+        self, u_pa: Vec3, dt_s: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """f(x) and F = df/dx, flat: (q, q_dot, F00, F01, F10, F11). The model's one hook."""
+        return predict_state(self.x[0], self.x[1], u_pa, dt_s, self.joint)
+
     def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
-        x_next, f_mat, _ = step((self.x[0], self.x[1]), u_pa, dt_s, self.joint, False)
-        return [x_next[0], x_next[1]], f_mat
+        q, qd, f00, f01, f10, f11 = self.transition(u_pa, dt_s)
+        return [q, qd], ((f00, f01), (f10, f11))
+
+    def _predict_with(self, u_pa: Vec3, dt_s: float, q_mat: Matrix) -> None:
+        """x = f(x) (eq 3.18) and P = F P F^T + q_mat (eq 3.19), written out."""
+        q, qd, f00, f01, f10, f11 = self.transition(u_pa, dt_s)
+        (p00, p01), (_, p11) = self.P
+        a00, a01 = f00 * p00 + f01 * p01, f00 * p01 + f01 * p11
+        a10, a11 = f10 * p00 + f11 * p01, f10 * p01 + f11 * p11
+        c01 = a00 * f10 + a01 * f11 + q_mat[0][1]
+        self.x = [q, qd]
+        self.P = [[a00 * f00 + a01 * f01 + q_mat[0][0], c01],
+                  [c01, a10 * f10 + a11 * f11 + q_mat[1][1]]]
+        self.x_prior, self.P_prior = self.x, self.P
+
+    def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        self.Q = self.process_noise(dt_s)
+        self._predict_with(u_pa, dt_s, self.Q)
 
 
 @dataclass
@@ -247,7 +269,6 @@ class REKF(EKF):
 
         whatever the number of rows; R is diagonal (independent sensors).
         """
-        f, f_mat = self._propagate(u_pa, dt_s)
         q = self.process_noise(dt_s)
         self.Q = q
         d_t = self.rekf.d_t
@@ -256,11 +277,9 @@ class REKF(EKF):
             if dt_s != self._bqb_dt:
                 self._bqb_dt = dt_s
                 self._bqb = propagate_covariance(self.rekf.b_t, q, ((0.0, 0.0), (0.0, 0.0)))
-            bqb = self._bqb
-            self.x = f
-            self.P = propagate_covariance(f_mat, self.P, bqb)
-            self.x_prior, self.P_prior = self.x, self.P
+            self._predict_with(u_pa, dt_s, self._bqb)
             return
+        f, f_mat = self._propagate(u_pa, dt_s)
         (b00, b01), (b10, b11) = self.rekf.b_t
         w00 = w01 = w11 = 0.0
         u00 = u01 = u10 = u11 = 0.0
