@@ -107,6 +107,15 @@ def phi1_2(z: Mat2) -> Mat2:
     return ((c0 + c1 * n11, c1 * n12), (c1 * n21, c0 + c1 * n22))
 
 
+def _real_pair_coefficients(s: float, d: float) -> tuple[float, float, float, float]:
+    """c0, c1 of exp and of phi1 for real eigenvalues s +- d (d > 0): g(Z) = c0 I + c1 N."""
+    es = math.exp(s)
+    ed = math.exp(d)
+    e0, e1 = es * 0.5 * (ed + 1.0 / ed), es * 0.5 * (ed - 1.0 / ed) / d
+    plus, minus = _phi0_real(s + d), _phi0_real(s - d)
+    return e0, e1, 0.5 * (plus + minus), (plus - minus) / (2.0 * d)
+
+
 def expm_phi1_2(z: Mat2) -> tuple[Mat2, Mat2]:
     """exp(Z) and phi1(Z) together, sharing the eigen-decomposition (the filters' hot path)."""
     (z11, z12), (z21, z22) = z
@@ -114,12 +123,7 @@ def expm_phi1_2(z: Mat2) -> tuple[Mat2, Mat2]:
     disc = s * s - (z11 * z22 - z12 * z21)
     n11, n22 = z11 - s, z22 - s
     if disc > _SMALL_D * _SMALL_D:  # real eigenvalues s +- d, the overdamped joint's case
-        d = math.sqrt(disc)
-        es = math.exp(s)
-        ed = math.exp(d)
-        e0, e1 = es * 0.5 * (ed + 1.0 / ed), es * 0.5 * (ed - 1.0 / ed) / d
-        plus, minus = _phi0_real(s + d), _phi0_real(s - d)
-        c0, c1 = 0.5 * (plus + minus), (plus - minus) / (2.0 * d)
+        e0, e1, c0, c1 = _real_pair_coefficients(s, math.sqrt(disc))
         return (
             ((e0 + e1 * n11, e1 * z12), (e1 * z21, e0 + e1 * n22)),
             ((c0 + c1 * n11, c1 * z12), (c1 * z21, c0 + c1 * n22)),
@@ -199,12 +203,7 @@ def predict_state(
         (e00, e01), (e10, e11) = expm2(((0.0, dt_s), (z21, z22)))
         (c00, c01), (c10, c11) = phi1_2(((0.0, dt_s), (z21, z22)))
     else:
-        d = math.sqrt(disc)
-        es = math.exp(s)
-        ed = math.exp(d)
-        e0, e1 = es * 0.5 * (ed + 1.0 / ed), es * 0.5 * (ed - 1.0 / ed) / d
-        plus, minus = _phi0_real(s + d), _phi0_real(s - d)
-        c0, c1 = 0.5 * (plus + minus), (plus - minus) / (2.0 * d)
+        e0, e1, c0, c1 = _real_pair_coefficients(s, math.sqrt(disc))
         e00, e01, e10, e11 = e0 - e1 * s, e1 * dt_s, e1 * z21, e0 + e1 * s
         c00, c01, c10, c11 = c0 - c1 * s, c1 * dt_s, c1 * z21, c0 + c1 * s
     return (

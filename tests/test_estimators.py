@@ -24,7 +24,12 @@ from services.fusion.estimators import (
     Row,
     process_noise,
 )
-from services.fusion.smallmat import is_spd2
+
+
+def is_spd2(p) -> bool:
+    """Symmetric positive definite (2 x 2): exact symmetry, positive diagonal and determinant."""
+    return p[0][1] == p[1][0] and p[0][0] > 0.0 and p[0][0] * p[1][1] - p[0][1] * p[1][0] > 0.0
+
 
 TUNING = FilterTuning(accel_psd_rad2_per_s3=0.5, angle_psd_rad2_per_s=1e-5)
 A = np.array([[0.0, 1.0], [-12.0, -3.0]])

@@ -233,6 +233,18 @@ def test_chamber_map_signs():
     assert dynamics.bending_torque((1e5, 1e5, 1e5), P) == pytest.approx(0.0, abs=1e-12)
 
 
+def test_coriolis_is_half_the_inertia_slope_times_the_rate():
+    for q, qd in [(0.0, 1.0), (0.4, -2.0), (1.3, 0.5)]:
+        assert dynamics.coriolis(q, qd, P) == pytest.approx(0.5 * dynamics.inertia_dq(q, P) * qd)
+
+
+def test_thesis_tilt_is_the_default_mount():
+    from model.sensor_geometry import THESIS_MOUNT, accel_tilt_rad
+
+    for a in [(0.0, -3.0, 9.0), (0.5, 2.0, 9.5), (0.0, -9.8, 0.1)]:
+        assert accel_tilt_rad(a) == pytest.approx(THESIS_MOUNT.tilt_rad(a), abs=1e-15)
+
+
 def test_sensor_geometry():
     for q in [0.0, 0.3, -0.8]:
         l1, l2 = wire_lengths_m(q, 0.17, 0.025)

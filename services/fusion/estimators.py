@@ -30,9 +30,9 @@ import msgspec
 
 from model.discretize import predict_state, step
 from model.parameters import NOMINAL, JointParameters
-from services.fusion.smallmat import Matrix
 
 Vec3 = tuple[float, float, float]
+Matrix = list[list[float]]  # 2 x 2, row-major: plain floats beat numpy at this size
 
 ANGLE, RATE = 0, 1  # state index a row measures
 
