@@ -1,0 +1,1 @@
+"""Device emulators answering on the same bus interfaces as the real chips."""
