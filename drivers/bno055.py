@@ -1,0 +1,196 @@
+"""Bosch BNO055 IMU over I2C (any ``smbus2.SMBus``-like object), accelerometer and gyroscope.
+
+Register facts from ../shared/HARDWARE.md. The driver probes CHIP_ID (0xA0), resets through
+SYS_TRIGGER and waits out the ~650 ms during which the chip does not acknowledge, selects page
+0, m/s^2 and rad/s units and a non-fusion mode (ACCGYRO by default), and reads ACC, MAG and GYR
+in one 18-byte auto-increment burst from 0x08 (int16 little-endian, sign-extended; 100 LSB per
+m/s^2, 900 LSB per rad/s in rps mode).
+
+The Raspberry Pi's I2C master mishandles the BNO055's clock stretching and corrupts bytes (often
+bit 7 of the first). Frames are sanity-checked: |a| within a plausible band and no impossible
+jump from the previous good frame; a frame that fails is dropped and counted in ``rejected``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from drivers.errors import DeviceError, DeviceNotFound
+from drivers.mcp4728 import SMBusLike
+
+CHIP_ID = 0x00
+CHIP_ID_VALUE = 0xA0
+ACC_DATA = 0x08
+GYR_DATA = 0x14
+CALIB_STAT = 0x35
+UNIT_SEL = 0x3B
+OPR_MODE = 0x3D
+PWR_MODE = 0x3E
+SYS_TRIGGER = 0x3F
+PAGE_ID = 0x07
+
+MODE_CONFIG = 0x00
+MODE_ACCGYRO = 0x05
+MODE_IMU = 0x08
+MODE_NDOF = 0x0C
+
+UNIT_ACCEL_MG = 0x01  # bit0: 0 = m/s^2
+UNIT_GYRO_RPS = 0x02  # bit1: 1 = rad/s
+
+ACCEL_LSB_PER_MPS2 = 100.0
+GYRO_LSB_PER_RPS = 900.0
+BASE_ADDRESS = 0x28
+TIP_ADDRESS = 0x29
+STANDARD_GRAVITY = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class ImuFrame:
+    accel_mps2: tuple[float, float, float]
+    gyro_rps: tuple[float, float, float]
+
+
+def _int16(lo: int, hi: int) -> int:
+    value = lo | (hi << 8)
+    return value - 0x10000 if value & 0x8000 else value  # sign extension
+
+
+class Bno055:
+    """One BNO055.
+
+    Parameters
+    ----------
+    bus : SMBus-like
+    bus_name : str
+        Named in errors ("/dev/i2c-3").
+    address : int
+        0x28 (ADR low, the base IMU) or 0x29 (ADR high, the tip IMU).
+    into_config_s, out_of_config_s : float
+        Mode switch delays (datasheet 19 ms and 7 ms; drivers use 20 and 10).
+    reset_timeout_s : float
+        How long to wait for CHIP_ID after a reset.
+    accel_band_mps2 : (float, float)
+        Plausible |a| of a good frame (the tip feels gravity plus modest acceleration).
+    max_jump_mps2 : float
+        Largest plausible change of any accelerometer axis between consecutive good frames.
+    """
+
+    def __init__(
+        self,
+        bus: SMBusLike,
+        bus_name: str = "i2c",
+        address: int = BASE_ADDRESS,
+        *,
+        into_config_s: float = 0.020,
+        out_of_config_s: float = 0.010,
+        reset_timeout_s: float = 1.5,
+        accel_band_mps2: tuple[float, float] = (0.3 * STANDARD_GRAVITY, 4.0 * STANDARD_GRAVITY),
+        max_jump_mps2: float = 15.0,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.bus = bus
+        self.bus_name = bus_name
+        self.address = address
+        self.into_config_s = into_config_s
+        self.out_of_config_s = out_of_config_s
+        self.reset_timeout_s = reset_timeout_s
+        self.accel_band_mps2 = accel_band_mps2
+        self.max_jump_mps2 = max_jump_mps2
+        self.sleep = sleep
+        self.clock = clock
+        self.rejected = 0
+        self.read_errors = 0
+        self._last_good: ImuFrame | None = None
+
+    @property
+    def where(self) -> str:
+        return f"address 0x{self.address:02x}"
+
+    def _read(self, register: int, length: int) -> list[int]:
+        try:
+            return self.bus.read_i2c_block_data(self.address, register, length)
+        except OSError as exc:
+            raise DeviceNotFound(self.bus_name, self.where,
+                                 f"no answer reading 0x{register:02x} ({exc})") from None
+
+    def _write(self, register: int, value: int) -> None:
+        try:
+            self.bus.write_i2c_block_data(self.address, register, [value])
+        except OSError as exc:
+            raise DeviceNotFound(self.bus_name, self.where,
+                                 f"no answer writing 0x{register:02x} ({exc})") from None
+
+    def probe(self) -> None:
+        """Check CHIP_ID; raises DeviceNotFound (no answer) or DeviceError (wrong chip)."""
+        chip = self._read(CHIP_ID, 1)[0]
+        if chip != CHIP_ID_VALUE:
+            raise DeviceError(self.bus_name, self.where,
+                              f"CHIP_ID reads 0x{chip:02x}, a BNO055 reads 0x{CHIP_ID_VALUE:02x}")
+
+    def reset(self) -> None:
+        """System reset, then poll CHIP_ID through the chip's silent period."""
+        self._write(SYS_TRIGGER, 0x20)
+        deadline = self.clock() + self.reset_timeout_s
+        last = "no answer"
+        while self.clock() < deadline:
+            self.sleep(0.01)
+            try:
+                chip = self.bus.read_i2c_block_data(self.address, CHIP_ID, 1)[0]
+            except OSError as exc:  # NACK: still booting
+                last = f"no answer ({exc})"
+                continue
+            if chip == CHIP_ID_VALUE:
+                return
+            last = f"CHIP_ID 0x{chip:02x}"
+        raise DeviceError(self.bus_name, self.where,
+                          f"did not come back within {self.reset_timeout_s} s of a reset ({last})")
+
+    def set_mode(self, mode: int) -> None:
+        self._write(OPR_MODE, mode)
+        self.sleep(self.into_config_s if mode == MODE_CONFIG else self.out_of_config_s)
+
+    def configure(self, mode: int = MODE_ACCGYRO) -> None:
+        """Probe, reset, select page 0, SI units (m/s^2, rad/s) and ``mode``."""
+        self.probe()
+        self.reset()
+        self.set_mode(MODE_CONFIG)
+        self._write(PAGE_ID, 0)
+        self._write(PWR_MODE, 0x00)
+        self._write(UNIT_SEL, UNIT_GYRO_RPS)
+        self.set_mode(mode)
+
+    def calibration_status(self) -> tuple[int, int, int, int]:
+        """(sys, gyro, accel, mag), each 0..3 (3 = calibrated)."""
+        byte = self._read(CALIB_STAT, 1)[0]
+        return (byte >> 6) & 3, (byte >> 4) & 3, (byte >> 2) & 3, byte & 3
+
+    def read(self) -> ImuFrame | None:
+        """One ACC+MAG+GYR burst; None (and ``rejected`` + 1) for an implausible frame."""
+        raw = self._read(ACC_DATA, 18)
+        if len(raw) != 18:
+            self.rejected += 1
+            return None
+        accel = tuple(_int16(raw[i], raw[i + 1]) / ACCEL_LSB_PER_MPS2 for i in (0, 2, 4))
+        gyro = tuple(_int16(raw[i], raw[i + 1]) / GYRO_LSB_PER_RPS for i in (12, 14, 16))
+        frame = ImuFrame(accel, gyro)  # type: ignore[arg-type]
+        if not self._plausible(frame):
+            self.rejected += 1
+            return None
+        self._last_good = frame
+        return frame
+
+    def _plausible(self, frame: ImuFrame) -> bool:
+        norm = math.sqrt(sum(a * a for a in frame.accel_mps2))
+        lo, hi = self.accel_band_mps2
+        if not lo <= norm <= hi:
+            return False
+        last = self._last_good
+        if last is not None:
+            jump = max(abs(a - b) for a, b in zip(frame.accel_mps2, last.accel_mps2, strict=True))
+            if jump > self.max_jump_mps2:
+                return False
+        return True

@@ -1,0 +1,107 @@
+"""BNO055 driver against the register-file emulator, fault cases included."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from drivers.bno055 import MODE_ACCGYRO, Bno055
+from drivers.errors import DeviceError, DeviceNotFound
+from sim.devices.bno055 import Bno055Emulator
+from sim.devices.i2c_bus import EmulatedSMBus
+
+
+class FakeTime:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += s
+
+
+def _imu(chip_id: int = 0xA0):
+    t = FakeTime()
+    bus = EmulatedSMBus()
+    emu = Bno055Emulator(chip_id=chip_id, clock=t.clock)
+    bus.attach(0x29, emu)
+    return Bno055(bus, "/dev/i2c-3", 0x29, sleep=t.sleep, clock=t.clock), emu, t
+
+
+def test_configure_survives_the_reset_silence_and_reads_si_units():
+    imu, emu, t = _imu()
+    imu.configure()
+    assert t.now >= 0.65  # it waited the chip out
+    assert emu.mode == MODE_ACCGYRO
+    emu.set_sample((0.125, -4.5, 8.75), (0.5, -1.25, 0.0111))
+    frame = imu.read()
+    assert frame.accel_mps2 == pytest.approx((0.125, -4.5, 8.75), abs=0.0100001)  # 1 LSB
+    assert frame.gyro_rps == pytest.approx((0.5, -1.25, 0.0111), abs=1 / 900)
+
+
+def test_data_reads_zero_in_config_mode():
+    imu, emu, _ = _imu()
+    imu.probe()
+    raw = emu.read(0x08, 18)
+    assert raw == [0] * 18
+    assert imu.read() is None and imu.rejected == 1  # |a| = 0: no real frame
+
+
+def test_negative_values_are_sign_extended():
+    imu, emu, _ = _imu()
+    imu.configure()
+    emu.set_sample((-9.8, -0.01, -0.2), (-3.0, -0.001, -30.0))
+    frame = imu.read()
+    assert all(v < 0 for v in frame.accel_mps2)
+    assert frame.gyro_rps[2] == pytest.approx(-30.0, abs=0.002)
+
+
+def test_corrupted_frame_is_rejected_and_counted():
+    imu, emu, _ = _imu()
+    imu.configure()
+    emu.set_sample((0.0, 0.3, 9.79), (0.0, 0.0, 0.0))
+    assert imu.read() is not None
+    emu.corrupt_reads = 1
+    assert imu.read() is None
+    assert imu.rejected == 1
+    good = imu.read()
+    assert good is not None and good.accel_mps2[2] == pytest.approx(9.79, abs=0.01)
+
+
+def test_wrong_chip_names_bus_address_and_value():
+    imu, _, _ = _imu(chip_id=0x00)
+    with pytest.raises(DeviceError, match=r"/dev/i2c-3 address 0x29: CHIP_ID reads 0x00"):
+        imu.probe()
+
+
+def test_missing_device_names_bus_and_address():
+    t = FakeTime()
+    imu = Bno055(EmulatedSMBus(), "/dev/i2c-3", 0x28, sleep=t.sleep, clock=t.clock)
+    with pytest.raises(DeviceNotFound, match=r"/dev/i2c-3 address 0x28: no answer"):
+        imu.configure()
+
+
+def test_a_chip_that_never_returns_from_reset_is_reported():
+    imu, emu, t = _imu()
+    emu.silent_until = math.inf
+    with pytest.raises(DeviceNotFound):
+        imu.probe()
+    emu.silent_until = -1
+    imu.probe()
+
+    def never_back(register, data):  # noqa: ANN001
+        emu.silent_until = math.inf
+
+    emu.write = never_back
+    with pytest.raises(DeviceError, match="did not come back"):
+        imu.reset()
+
+
+def test_calibration_status_fields():
+    imu, emu, _ = _imu()
+    imu.configure()
+    emu.calib = 0b11_10_01_00
+    assert imu.calibration_status() == (3, 2, 1, 0)
