@@ -35,9 +35,9 @@ event = st.one_of(
 )
 
 
-def _run(events):
+def _run(events, safety=None):
     """Feed events while ticking every PERIOD; yield (time, safety, output, previous)."""
-    safety = ValveSafety(CONFIG)
+    safety = safety if safety is not None else ValveSafety(CONFIG)
     t = 0.0
     stamp = 1000
     previous = safety.tick(t)
@@ -74,10 +74,9 @@ def test_output_is_always_finite_clamped_and_rate_limited(events):
 @settings(max_examples=300, deadline=None)
 @given(st.lists(event, max_size=40), st.floats(min_value=0.0, max_value=1.0))
 def test_silence_vents_within_watchdog_plus_one_period(events, extra):
-    safety = None
-    for _, safety, _, _ in _run(events):
+    safety = ValveSafety(CONFIG)
+    for _ in _run(events, safety):
         pass
-    safety = safety or ValveSafety(CONFIG)
     last_valid = safety.last_valid_s
     t = safety.last_tick_s or 0.0
     deadline = max(last_valid, t) + CONFIG.watchdog_s + PERIOD
