@@ -6,21 +6,11 @@ import math
 
 import pytest
 
+from conftest import FakeTime
 from drivers.bno055 import MODE_ACCGYRO, Bno055
 from drivers.errors import DeviceError, DeviceNotFound
 from sim.devices.bno055 import Bno055Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
-
-
-class FakeTime:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def clock(self) -> float:
-        return self.now
-
-    def sleep(self, s: float) -> None:
-        self.now += s
 
 
 def _imu(chip_id: int = 0xA0):
