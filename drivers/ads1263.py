@@ -76,7 +76,8 @@ class Ads1263:
         try:
             return self.spi.xfer2(list(data))
         except OSError as exc:
-            raise DeviceNotFound(self.bus_name, self.where, f"SPI transfer failed ({exc})") from None
+            raise DeviceNotFound(self.bus_name, self.where,
+                                 f"SPI transfer failed ({exc})") from None
 
     def read_registers(self, address: int, count: int) -> list[int]:
         out = self._xfer([RREG | address, count - 1] + [0] * count)
