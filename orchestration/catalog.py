@@ -9,10 +9,13 @@ SERVICES: dict[str, str] = {
     "plant": "sim.plant_service",
     "monitor": "services.monitor.service",
     "fusion": "services.fusion.service",
+    "imu": "services.imu.service",
+    "wire": "services.wire.service",
+    "valves": "services.valves.service",
 }
 
 #: services of DESIGN.md that later issues build; named so the error can say so
-PLANNED = ("imu", "wire", "mocap", "lqg", "valves", "log")
+PLANNED = ("mocap", "lqg", "log")
 
 
 class UnknownService(LookupError):

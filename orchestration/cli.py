@@ -43,8 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Embedded router plus every service of hosts.toml's `sim` host as separate "
         "processes; prints live figures and a final table of messages sent and received.",
     )
-    p.add_argument("--duration", type=float, default=20.0, metavar="S",
-                   help="stop after S seconds (default 20; Ctrl-C stops earlier)")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="stop after S seconds (default 30; Ctrl-C stops earlier)")
+    p.add_argument("--scenario", default="sine25", metavar="NAME",
+                   help="open-loop scenario of the scenario file (default sine25)")
+    p.add_argument("--scenarios", dest="scenarios_file", metavar="FILE",
+                   help="scenario file (default: the packaged copy of the benchmark)")
+    p.add_argument("--estimator", metavar="NAME", help="rekf (default), ekf, ukf or kf")
     p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
 
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "sim":
             from orchestration.sim_command import run_sim
 
-            return run_sim(args.duration, args.json, args.hosts)
+            return run_sim(args.duration, args.json, args.hosts, args.scenario,
+                           args.scenarios_file, args.estimator)
         if args.command == "eval":
             from orchestration.eval_command import run_eval
 

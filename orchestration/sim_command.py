@@ -4,8 +4,11 @@ Starts the embedded router (tcp/127.0.0.1:7447, so other ``softfuse`` commands f
 flags) and every service of hosts.toml's ``sim`` host as separate processes, the same processes
 ``softfuse up`` starts on the robot; prints what flows every few seconds and a final table.
 
-What runs today: the router, the plant (the true dynamics under an open-loop sine of pressure)
-and the monitor. The sensors, fusion, control and valves join as their issues land.
+What runs today: the router, the plant (the true dynamics under the scenario's open-loop
+pressure waveform), imu and wire (their drivers reading emulated chips fed by the plant through
+the scenario's sensor error models), valves (safety logic, emulated DAC and monitor ADC: it
+reports the chamber pressures, the fusion's input), fusion and the monitor. Not yet: mocap, the
+controller, and the plant taking its set points from the valves' DAC.
 """
 
 from __future__ import annotations
@@ -19,13 +22,16 @@ import threading
 import time
 from typing import Any
 
+import msgspec
+import numpy as np
 import zenoh
 
 from orchestration.hosts import host_spec, load_deployment, router_command, service_command
 from orchestration.supervisor import Child, Supervisor
-from schemas import Health, SchemaError, SimTruth, decode, keys
+from schemas import Health, SchemaError, SimTruth, StateEstimate, decode, keys
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
+from sim.scenario import scenario_named
 
 
 class Observer:
@@ -36,6 +42,12 @@ class Observer:
         self.truth: SimTruth | None = None
         self.health: dict[str, Health] = {}
         self.undecodable = 0
+        self.truth_t: list[float] = []
+        self.truth_q: list[float] = []
+        self.est_t: list[float] = []
+        self.est_q: list[float] = []
+        self.estimator = ""
+        self.latency_ms: list[float] = []
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -47,8 +59,17 @@ class Observer:
         with self.lock:
             if isinstance(message, SimTruth):
                 self.truth = message
+                self.truth_t.append(message.t_ns * 1e-9)
+                self.truth_q.append(message.theta_rad)
             elif isinstance(message, Health):
                 self.health[message.service] = message
+            elif isinstance(message, StateEstimate):
+                self.est_t.append(message.t_ns * 1e-9)
+                self.est_q.append(message.theta_rad)
+                self.estimator = message.estimator.value
+                if message.t_newest_sample_ns:
+                    # acquisition of the newest sample -> this estimate published (received)
+                    self.latency_ms.append((time.time_ns() - message.t_newest_sample_ns) * 1e-6)
 
     def line(self, elapsed_s: float) -> str:
         with self.lock:
@@ -57,10 +78,28 @@ class Observer:
         if truth is not None:
             parts.append(f"q = {math.degrees(truth.theta_rad):6.2f} deg")
             parts.append(f"p3 = {truth.pressure_pa[2] / 6894.757:5.1f} psi")
+        rmse = self.rmse_deg(window_s=2.0)
+        if rmse is not None:
+            parts.append(f"{self.estimator} error {rmse:.2f} deg RMS (last 2 s)")
         for name, h in sorted(health.items()):
             rate = sum(h.rate_hz.values())
             parts.append(f"{name}: {rate:.0f} msg/s")
         return " | ".join(parts)
+
+    def rmse_deg(self, window_s: float | None = None, skip_s: float = 0.0) -> float | None:
+        """RMSE of the estimates against sim/truth interpolated at their times."""
+        with self.lock:
+            tt, tq = np.array(self.truth_t), np.array(self.truth_q)
+            et, eq = np.array(self.est_t), np.array(self.est_q)
+        if len(tt) < 2 or len(et) == 0:
+            return None
+        mask = (et >= tt[0]) & (et <= tt[-1]) & (et >= tt[0] + skip_s)
+        if window_s is not None:
+            mask &= et >= et[-1] - window_s
+        if not mask.any():
+            return None
+        err = eq[mask] - np.interp(et[mask], tt, tq)
+        return math.degrees(math.sqrt(float(np.mean(err * err))))
 
     def messages(self) -> dict[str, dict[str, int]]:
         """Per key: sent (publishers' Health), received and dropped (the monitor's)."""
@@ -82,9 +121,23 @@ class Observer:
         return table
 
 
-def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None) -> int:
+def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
+            scenario_name: str = "sine25", scenarios_file: str | None = None,
+            estimator: str | None = None) -> int:
+    scenario = scenario_named(scenario_name, scenarios_file)
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, "sim", source)
+    params = {name: dict(values) for name, values in spec.params.items()}
+    for name in ("plant", "imu", "wire"):
+        params.setdefault(name, {})["scenario"] = scenario.name
+        if scenarios_file:
+            params[name]["scenarios_file"] = str(scenarios_file)
+    offsets = scenario.timing.clock_offset_s
+    params.setdefault("valves", {})["clock_offset_s"] = offsets.get("pi-low", 0.0)
+    params.setdefault("fusion", {})["fusion_rate_hz"] = scenario.fusion_rate_hz
+    if estimator:
+        params["fusion"]["estimator"] = estimator
+    spec = msgspec.structs.replace(spec, params=params)
     children = []
     if spec.router:
         children.append(Child("router", router_command(spec)))
@@ -130,9 +183,26 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None) -> 
     finally:
         supervisor.stop_all()
     table = observer.messages()
+    rmse = observer.rmse_deg(skip_s=scenario.settle_s + 3.0)  # after the imu's rest alignment
+    lat = np.array(observer.latency_ms)
+    latency = ({"estimate_p50": round(float(np.percentile(lat, 50)), 3),
+                "estimate_p99": round(float(np.percentile(lat, 99)), 3)} if lat.size else {})
     if as_json:
-        print(json.dumps({"duration_s": round(time.monotonic() - started, 3), "messages": table}))
+        print(json.dumps({
+            "scenario": scenario.name,
+            "duration_s": round(time.monotonic() - started, 3),
+            "rmse_deg": {observer.estimator or "none": rmse},
+            "latency_ms": latency,
+            "messages": table,
+        }))
     else:
+        if rmse is not None:
+            print(f"\n{scenario.name}: {observer.estimator} RMSE against truth {rmse:.3f} deg "
+                  f"over {len(observer.est_t)} estimates")
+        if latency:
+            print(f"acquisition -> estimate received, including the {0.03 * 1e3:.0f} ms "
+                  f"alignment lag: p50 {latency['estimate_p50']} ms, "
+                  f"p99 {latency['estimate_p99']} ms")
         print(f"\n{'key':44s} {'sent':>8s} {'received':>9s} {'dropped':>8s}")
         for key, row in sorted(table.items()):
             print(f"{key:44s} {row['sent']:8d} {row['received']:9d} {row['dropped']:8d}")

@@ -1,13 +1,13 @@
 """The plant process: integrates the simulated joint in real time and publishes ``sim/truth``.
 
-Until the devices issue adds the emulated DAC, the regulator set points come from the
-open-loop pressure waveform in its parameters (p3 bends; p1 = p2 = 0).
+The regulator set points come from the scenario's open-loop pressure waveform (p3 bends;
+p1 = p2 = 0). Taking them from the emulated DAC of the valve service instead is the next step
+(the devices issue); until then the valves' commands do not reach the simulated chambers.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Literal
 
 import msgspec
 
@@ -26,36 +26,37 @@ class PlantService(Service):
 
     class Params(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         rate_hz: float = 100.0  # sim/truth publication rate
-        waveform: Literal["sine", "square"] = "sine"
-        amplitude_psi: float = 25.0
-        frequency_hz: float = 0.05
-        rest_s: float = 3.0
-        stiffness_scale: float = 1.0
-        damping_scale: float = 1.0
-        alpha_scale: float = 1.0
-        inflate_tau_s: float = 0.08
-        deflate_tau_s: float = 0.35
+        scenario: str = "sine25"  # truth scales, pneumatic lag and pressure waveform
+        scenarios_file: str = ""  # "" = the packaged benchmark
 
     def __init__(self, node, params: Params) -> None:  # noqa: ANN001
         super().__init__(node, params)
-        joint = NOMINAL.scaled(
-            stiffness=params.stiffness_scale,
-            damping=params.damping_scale,
-            alpha=params.alpha_scale,
-        )
-        lag = PneumaticLag(inflate_tau_s=params.inflate_tau_s, deflate_tau_s=params.deflate_tau_s)
+        from sim.scenario import scenario_named
+
+        scenario = scenario_named(params.scenario, params.scenarios_file or None)
+        if scenario.input != "pressure":
+            raise ValueError(f"scenario {scenario.name!r} is closed loop: the controller that "
+                             "drives it is not built yet (the control issue)")
+        self.scenario = scenario
+        t = scenario.truth
+        joint = NOMINAL.scaled(stiffness=t.stiffness_scale, damping=t.damping_scale,
+                               alpha=t.alpha_scale)
+        lag = PneumaticLag(inflate_tau_s=t.inflate_tau_s, deflate_tau_s=t.deflate_tau_s)
         self.plant = Plant(joint, lag)
         self.truth = node.publisher(keys.SIM_TRUTH, SimTruth)
 
     def run(self) -> None:
-        p = self.params
+        s = self.scenario
+        amplitude_pa = min(s.amplitude_psi, s.p_max_psi) * PSI_TO_PA
         start = time.monotonic()
-        for _ in self.node.every(p.rate_hz):
+
+        def command(t_s: float) -> tuple[float, float, float]:
+            return (0.0, 0.0, pressure_waveform_pa(t_s, s.waveform, amplitude_pa,
+                                                   s.frequency_hz, s.rest_s))
+
+        for _ in self.node.every(self.params.rate_hz):
             t_s = time.monotonic() - start
-            p3 = pressure_waveform_pa(
-                t_s, p.waveform, p.amplitude_psi * PSI_TO_PA, p.frequency_hz, p.rest_s
-            )
-            self.plant.advance(max(t_s - self.plant.t_s, 0.0), (0.0, 0.0, p3))
+            self.plant.advance(max(t_s - self.plant.t_s, 0.0), command)
             q, qd = self.plant.x
             self.truth.put(
                 SimTruth(

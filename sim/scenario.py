@@ -176,3 +176,13 @@ def load_scenarios(path: str | Path | None = None) -> dict[str, Scenario]:
 
 def sweep_names(scenarios: dict[str, Scenario], sweep: str) -> list[str]:
     return [n for n in scenarios if n.startswith(f"{sweep}[")]
+
+
+def scenario_named(name: str, path: str | Path | None = None) -> Scenario:
+    """One scenario by name; an unknown name is a ConfigError listing the known ones."""
+    scenarios = load_scenarios(path)
+    if name not in scenarios:
+        known = ", ".join(n for n in scenarios if "[" not in n)
+        source = str(path) if path else str(default_scenarios_path())
+        raise ConfigError(source, "scenario", f"no scenario {name!r} (known: {known})")
+    return scenarios[name]

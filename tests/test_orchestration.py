@@ -122,10 +122,12 @@ def test_help_describes_what_exists():
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("run", "imu"), "not built yet"),
+        (("run", "mocap"), "not built yet"),
         (("run", "teleport"), "no service named 'teleport'"),
         (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),
-        (("run", "plant", "--set", "waveform=triangle"), "expected one of 'sine', 'square'"),
+        (("run", "fusion", "--set", "estimator=pf"), "expected one of 'ekf', 'kf', 'rekf'"),
+        (("run", "plant", "--set", "scenario=nosuch", "--connect", "tcp/127.0.0.1:1",
+          "--mode", "peer"), "no scenario 'nosuch'"),
         (("up", "pi-high"), "not built yet"),
         (("units", "nowhere"), "no such host"),
     ],

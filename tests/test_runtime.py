@@ -219,3 +219,14 @@ def test_liveliness_token_is_declared_and_withdrawn(endpoint):
         assert wait_until(lambda: any(k == zenoh.SampleKind.DELETE for _, k in events))
         assert events[0][0] == "softfuse/t4/alive/svc"
         watcher.undeclare()
+
+
+def test_rates_are_one_window_for_every_reader():
+    stats = MessageStats()
+    stats._rate_time -= 1.0  # pretend the window opened a second ago
+    for seq in range(50):
+        stats.count_received("k", seq)
+    rolled = stats.roll_rates()
+    assert rolled["k"] == pytest.approx(50, rel=0.05)
+    assert stats.rates() == rolled  # readers between rolls see the same numbers
+    assert stats.rates() == rolled

@@ -1,1 +1,1 @@
-"""imu: both BNO055s -> imu/{device}/raw and imu/angles. Not yet built (devices issue)."""
+"""imu: both BNO055s -> imu/{device}/raw and imu/angles (services.imu.service)."""

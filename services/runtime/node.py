@@ -139,8 +139,8 @@ class Node:
             self._error_log_times[key] = now
             log.warning("%s: " + fmt, self.service, *args)
 
-    def health(self) -> Health:
-        """The current Health message (rates since the previous call)."""
+    def health(self, roll: bool = False) -> Health:
+        """The current Health message; ``roll`` closes the rate window (the 1 Hz loop does)."""
         snap = self.stats.snapshot()
         return Health(
             t_ns=now_ns(),
@@ -150,15 +150,15 @@ class Node:
             uptime_s=time.monotonic() - self._started,
             published=snap["published"],
             received=snap["received"],
-            rate_hz=self.stats.rates(),
+            rate_hz=self.stats.roll_rates() if roll else self.stats.rates(),
             dropped=snap["dropped"],
             decode_errors=snap["decode_errors"],
             last_error=self.stats.last_error[:500],
             overruns=self.stats.overruns,
         )
 
-    def publish_health(self) -> None:
-        self._health_pub.put(self.health())
+    def publish_health(self, roll: bool = True) -> None:
+        self._health_pub.put(self.health(roll))
 
     def _health_loop(self) -> None:
         for _ in RateLoop(1.0, self.stop):

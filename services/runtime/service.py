@@ -134,7 +134,11 @@ def run_service(cls: type[Service], argv: list[str] | None = None) -> int:
             node = Node(session, cls.NAME, config.robot, config.host)
             node.stop = stop
             try:
-                service = cls(node, params)
+                try:
+                    service = cls(node, params)
+                except ConfigError as exc:
+                    print(f"softfuse {cls.NAME}: configuration error: {exc}", file=sys.stderr)
+                    return 2
                 node.start()
                 log.info("started (robot %s, zenoh %s)", config.robot, config.zenoh.mode)
                 service.run()

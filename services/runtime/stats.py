@@ -25,6 +25,7 @@ class MessageStats:
         self._last_seq: dict[str, int] = {}
         self._rate_base: dict[str, int] = {}
         self._rate_time = time.monotonic()
+        self._rates: dict[str, float] = {}
 
     def count_published(self, key: str) -> None:
         with self._lock:
@@ -57,7 +58,15 @@ class MessageStats:
             self.overruns += n
 
     def rates(self) -> dict[str, float]:
-        """Messages per second per key (published plus received) since the previous call."""
+        """Messages per second per key over the last completed rate window (``roll_rates``)."""
+        with self._lock:
+            return dict(self._rates)
+
+    def roll_rates(self) -> dict[str, float]:
+        """Close the rate window: per-key rates (published plus received) since the last roll.
+
+        Only the health loop rolls (once a second), so every reader sees the same window.
+        """
         with self._lock:
             now = time.monotonic()
             elapsed = max(now - self._rate_time, 1e-9)
@@ -68,7 +77,8 @@ class MessageStats:
             rates = {k: (n - self._rate_base.get(k, 0)) / elapsed for k, n in totals.items()}
             self._rate_base = dict(totals)
             self._rate_time = now
-            return rates
+            self._rates = rates
+            return dict(rates)
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         """Copies of the counters, taken under the lock."""

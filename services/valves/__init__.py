@@ -1,1 +1,1 @@
-"""valves: MCP4728 + ITV1030 safety service. Not yet built (devices issue)."""
+"""valves: MCP4728 + ITV1030 under the safety logic of services.valves.safety."""

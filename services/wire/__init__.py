@@ -1,1 +1,1 @@
-"""wire: the ADS1263 draw-wire sensors -> wire/sample. Not yet built (devices issue)."""
+"""wire: the two draw-wire sensors on an ADS1263 -> wire/sample (services.wire.service)."""

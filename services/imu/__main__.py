@@ -1,0 +1,3 @@
+from services.imu.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,109 @@
+"""The imu service: both BNO055s -> imu/{device}/raw and imu/angles.
+
+``bus = "emulated"`` reads two emulated chips fed by the simulated robot (sim/truth through the
+scenario's sensor error models); any other value is an I2C device path (``/dev/i2c-1``, or the
+software bus ``/dev/i2c-3`` recommended for the BNO055 on a Pi). Nothing else differs.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import msgspec
+
+from drivers.bno055 import BASE_ADDRESS, MODE_ACCGYRO, TIP_ADDRESS, Bno055
+from drivers.buses import open_i2c
+from drivers.errors import DeviceError
+from model.sensor_geometry import Mount
+from schemas import ImuAngles, ImuRaw, keys
+from services.imu.angles import ImuAngleTracker
+from services.runtime import Service, now_ns, run_service
+
+log = logging.getLogger("softfuse")
+
+
+class MountSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One IMU's bending axis and 'up' in its own axes (default: the thesis's eq 3.5)."""
+
+    axis: tuple[float, float, float] = (-1.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+
+class ImuParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    bus: str = "emulated"  # "emulated" or an I2C device path
+    base_address: int = BASE_ADDRESS
+    tip_address: int = TIP_ADDRESS
+    rate_hz: float = 100.0
+    calibration_s: float = 2.0  # the robot rests this long at start: offsets are measured
+    base_mount: MountSettings = msgspec.field(default_factory=MountSettings)
+    tip_mount: MountSettings = msgspec.field(default_factory=MountSettings)
+    scenario: str = "sine25"  # emulated bus only: whose sensor errors to simulate
+    scenarios_file: str = ""  # emulated bus only: "" = the packaged benchmark
+    clock_offset_s: float = 0.0  # emulated bus only: this host's clock error
+
+
+class ImuService(Service):
+    """Reads both IMUs at rate_hz and publishes their raw samples and the bending angles."""
+
+    NAME = "imu"
+    DESCRIPTION = "Both BNO055s -> imu/{device}/raw and imu/angles (eq 3.5-3.7, gyro integral)."
+    Params = ImuParams
+
+    def __init__(self, node, params: ImuParams) -> None:  # noqa: ANN001
+        super().__init__(node, params)
+        self.offset_ns = int(params.clock_offset_s * 1e9)
+        if params.bus == "emulated":
+            from sim.devices.rigs import ImuRig, TruthFollower
+            from sim.scenario import scenario_named
+
+            scenario = scenario_named(params.scenario, params.scenarios_file or None)
+            truth = TruthFollower()
+            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+            self.rig = ImuRig(scenario, truth)
+            bus, bus_name = self.rig.bus, "emulated-i2c"
+        else:
+            bus, bus_name = open_i2c(params.bus), params.bus
+        self.base = Bno055(bus, bus_name, params.base_address)
+        self.tip = Bno055(bus, bus_name, params.tip_address)
+        self.tracker = ImuAngleTracker(
+            params.calibration_s,
+            Mount(params.base_mount.axis, params.base_mount.up),
+            Mount(params.tip_mount.axis, params.tip_mount.up),
+        )
+        self.raw = {
+            "base": node.publisher(keys.imu_raw("base"), ImuRaw),
+            "tip": node.publisher(keys.imu_raw("tip"), ImuRaw),
+        }
+        self.angles = node.publisher(keys.IMU_ANGLES, ImuAngles)
+        self.read_errors = 0
+
+    def _configure(self) -> None:
+        for imu in (self.base, self.tip):
+            imu.configure(MODE_ACCGYRO)
+
+    def run(self) -> None:
+        self._configure()
+        for _ in self.node.every(self.params.rate_hz):
+            t_ns = now_ns() + self.offset_ns
+            try:
+                base, tip = self.base.read(), self.tip.read()
+            except DeviceError as exc:
+                self.read_errors += 1
+                self.node.stats.record_error(str(exc))
+                continue
+            if base is None or tip is None:
+                continue  # a corrupted frame: counted by the driver, skipped here
+            for name, frame in (("base", base), ("tip", tip)):
+                self.raw[name].put(ImuRaw(t_ns=t_ns, device=name, accel_mps2=frame.accel_mps2,
+                                          gyro_rps=frame.gyro_rps))
+            a = self.tracker.update(t_ns * 1e-9, base.accel_mps2, base.gyro_rps,
+                                    tip.accel_mps2, tip.gyro_rps)
+            self.angles.put(ImuAngles(
+                t_ns=t_ns, theta_accel_rad=a.theta_accel_rad, theta_gyro_rad=a.theta_gyro_rad,
+                omega_gyro_rps=a.omega_gyro_rps, accel_norm_base_mps2=a.accel_norm_base_mps2,
+                accel_norm_tip_mps2=a.accel_norm_tip_mps2,
+            ))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(ImuService, argv)

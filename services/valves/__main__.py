@@ -1,0 +1,3 @@
+from services.valves.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""The valve service (pi-low): safety-checked regulator set points out, monitor pressures in.
+
+Subscribes valves/command and valves/estop; every 1 / rate_hz it advances the safety logic
+(services.valves.safety: clamp, slew limit, watchdog, estop), writes the result to the MCP4728
+that drives the ITV1030s, reads the regulators' monitor outputs on the ADS1263 and publishes
+valves/measured; valves/status goes out on every change of state and at 1 Hz. It vents on
+SIGTERM and on any internal error. ``dac_bus``/``adc_bus`` = "emulated" use the simulated chips.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import msgspec
+
+from drivers.ads1263 import AINCOM, Ads1263
+from drivers.buses import open_i2c, open_spi
+from drivers.errors import DeviceError
+from drivers.mcp4728 import MCP4728_ADDRESS, Itv1030, Mcp4728
+from schemas import (
+    EStop,
+    EStopAction,
+    Message,
+    PressureCommand,
+    PressureMeasured,
+    ValveStatus,
+    keys,
+)
+from services.runtime import Service, now_ns, run_service
+from services.valves.safety import ValveSafety, ValveSafetyConfig
+
+log = logging.getLogger("softfuse")
+
+
+class ValveParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    dac_bus: str = "emulated"  # "emulated" or an I2C device path
+    dac_address: int = MCP4728_ADDRESS
+    dac_channels: list[int] = msgspec.field(default_factory=lambda: [0, 1, 2])
+    adc_bus: str = "emulated"  # "emulated" or an SPI device path
+    monitor_inputs: list[int] = msgspec.field(default_factory=lambda: [2, 3, 4])
+    rate_hz: float = 100.0
+    regulator: Itv1030 = msgspec.field(default_factory=Itv1030)
+    safety: ValveSafetyConfig = msgspec.field(default_factory=ValveSafetyConfig)
+    clock_offset_s: float = 0.0  # emulated buses only: this host's clock error
+
+
+class ValveService(Service):
+    """The one process that can hurt someone: it trusts nobody."""
+
+    NAME = "valves"
+    DESCRIPTION = "Safety-checked regulator commands (MCP4728 -> ITV1030); monitor pressures."
+    Params = ValveParams
+
+    def __init__(self, node, params: ValveParams) -> None:  # noqa: ANN001
+        super().__init__(node, params)
+        self.offset_ns = int(params.clock_offset_s * 1e9)
+        emulated = "emulated" in (params.dac_bus, params.adc_bus)
+        rig = None
+        if emulated:
+            from sim.devices.rigs import TruthFollower, ValveRig
+
+            truth = TruthFollower()
+            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+            rig = ValveRig(truth, params.regulator, params.monitor_inputs)
+            self.rig = rig
+        dac_bus = rig.bus if params.dac_bus == "emulated" else open_i2c(params.dac_bus)
+        spi = rig.spi if params.adc_bus == "emulated" else open_spi(params.adc_bus)
+        self.dac = Mcp4728(dac_bus, params.dac_bus, params.dac_address)
+        self.adc = Ads1263(spi, params.adc_bus)
+        self.safety = ValveSafety(params.safety)
+        self.measured = node.publisher(keys.VALVES_MEASURED, PressureMeasured)
+        self.status = node.publisher(keys.VALVES_STATUS, ValveStatus)
+        self.t_written_ns = 0
+        node.subscribe(keys.VALVES_COMMAND, self._on_message)
+        node.subscribe(keys.VALVES_ESTOP, self._on_message)
+
+    def _on_message(self, _key: str, m: Message) -> None:
+        if isinstance(m, PressureCommand):
+            self.safety.command(time.monotonic(), m.pressure_pa, m.t_ns, m.t_source_ns)
+        elif isinstance(m, EStop):
+            if m.action == EStopAction.ENGAGE:
+                self.safety.estop(f"estop by {m.operator}: {m.reason}".rstrip(": "))
+            else:
+                self.safety.rearm(f"re-armed by {m.operator}")
+            self._publish_status()
+
+    def _write(self, output_pa: tuple[float, float, float]) -> None:
+        for channel, p in zip(self.params.dac_channels, output_pa, strict=True):
+            self.dac.write_volts(channel, self.params.regulator.command_volts(p))
+        self.t_written_ns = now_ns()
+
+    def _publish_status(self) -> None:
+        s = self.safety
+        self.status.put(ValveStatus(
+            t_ns=now_ns() + self.offset_ns, state=s.state, reason=s.reason, output_pa=s.output_pa,
+            p_max_pa=self.params.safety.p_max_pa, t_written_ns=self.t_written_ns,
+            t_source_ns=s.last_source_ns,
+        ))
+
+    def _read_monitors(self) -> tuple[float, float, float] | None:
+        try:
+            codes = self.adc.scan([(ain, AINCOM) for ain in self.params.monitor_inputs])
+        except DeviceError as exc:
+            self.node.stats.record_error(str(exc))
+            return None
+        itv = self.params.regulator
+        p = [itv.pressure_from_monitor(self.adc.volts(c)) for c in codes]
+        return (p[0], p[1], p[2])
+
+    def run(self) -> None:
+        self.dac.probe()
+        self._write((0.0, 0.0, 0.0))
+        self.adc.configure(data_rate_sps=2400.0)
+        last_state = None
+        next_status = time.monotonic()
+        try:
+            for _ in self.node.every(self.params.rate_hz):
+                now = time.monotonic()
+                try:
+                    self._write(self.safety.tick(now))
+                except DeviceError as exc:
+                    self.safety.fault(str(exc))
+                    self.node.stats.record_error(str(exc))
+                    self._write((0.0, 0.0, 0.0))  # may fail again: then it raises and we stop
+                measured = self._read_monitors()
+                if measured is not None:
+                    self.measured.put(PressureMeasured(t_ns=now_ns() + self.offset_ns,
+                                                       pressure_pa=measured))
+                if self.safety.state != last_state or now >= next_status:
+                    last_state = self.safety.state
+                    next_status = now + 1.0
+                    self._publish_status()
+        except Exception as exc:
+            self.safety.fault(repr(exc))
+            raise
+        finally:
+            self.safety.shutdown()
+            try:
+                self._write((0.0, 0.0, 0.0))
+            finally:
+                self._publish_status()
+            log.info("vented")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(ValveService, argv)

@@ -1,0 +1,3 @@
+from services.wire.service import main
+
+raise SystemExit(main())

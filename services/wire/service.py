@@ -1,0 +1,75 @@
+"""The wire service: the two draw-wire sensors on an ADS1263 -> wire/sample (eq 3.8).
+
+``bus = "emulated"`` reads an emulated ADS1263 whose inputs follow the simulated robot; any
+other value is an SPI device path such as ``/dev/spidev0.0``. Nothing else differs.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+from drivers.ads1263 import AINCOM, Ads1263
+from drivers.buses import open_spi
+from drivers.errors import DeviceError
+from schemas import WireSample, keys
+from services.runtime import Service, now_ns, run_service
+from services.wire.angle import WireAngleTracker
+
+
+class WireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    bus: str = "emulated"  # "emulated" or an SPI device path (/dev/spidev0.0)
+    rate_hz: float = 100.0
+    wire1_input: int = 0  # AIN of wire 1's wiper
+    wire2_input: int = 1
+    stroke_m: float = 0.5  # wire length at full scale (code 2^31)
+    radial_distance_m: float = 0.025  # d_r of eq 3.8
+    data_rate_sps: float = 1200.0  # two mux restarts per sample must fit in 1 / rate_hz
+    calibration_s: float = 2.0
+    scenario: str = "sine25"  # emulated bus only
+    scenarios_file: str = ""
+    clock_offset_s: float = 0.0  # emulated bus only
+
+
+class WireService(Service):
+    """Scans both wires at rate_hz and publishes their lengths and the bending angle."""
+
+    NAME = "wire"
+    DESCRIPTION = "Draw-wire sensors on an ADS1263 -> wire/sample (eq 3.8)."
+    Params = WireParams
+
+    def __init__(self, node, params: WireParams) -> None:  # noqa: ANN001
+        super().__init__(node, params)
+        self.offset_ns = int(params.clock_offset_s * 1e9)
+        if params.bus == "emulated":
+            from sim.devices.rigs import RefreshingSpi, TruthFollower, WireRig
+            from sim.scenario import scenario_named
+
+            scenario = scenario_named(params.scenario, params.scenarios_file or None)
+            truth = TruthFollower()
+            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+            spi, name = RefreshingSpi(WireRig(scenario, truth, params.stroke_m)), "emulated-spi"
+        else:
+            spi, name = open_spi(params.bus), params.bus
+        self.adc = Ads1263(spi, name)
+        self.tracker = WireAngleTracker(params.radial_distance_m, params.calibration_s)
+        self.sample = node.publisher(keys.WIRE_SAMPLE, WireSample)
+
+    def run(self) -> None:
+        p = self.params
+        self.adc.configure(data_rate_sps=p.data_rate_sps)
+        inputs = [(p.wire1_input, AINCOM), (p.wire2_input, AINCOM)]
+        for _ in self.node.every(p.rate_hz):
+            t_ns = now_ns() + self.offset_ns
+            try:
+                c1, c2 = self.adc.scan(inputs)
+            except DeviceError as exc:
+                self.node.stats.record_error(str(exc))
+                continue
+            l1, l2 = self.adc.ratio(c1) * p.stroke_m, self.adc.ratio(c2) * p.stroke_m
+            theta = self.tracker.update(t_ns * 1e-9, l1, l2)
+            self.sample.put(WireSample(t_ns=t_ns, l1_m=l1, l2_m=l2, theta_wire_rad=theta,
+                                       raw_codes=(c1, c2)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(WireService, argv)

@@ -1,0 +1,170 @@
+"""The simulated robot as the services' buses see it.
+
+Each rig owns emulated chips on an emulated bus and refreshes their readings from the plant's
+``sim/truth`` (extrapolated to the moment of the read) through the same sensor error models
+as ``softfuse eval`` (sim/sensors.py), with the scenario's numbers. A sample the scenario drops
+is a bus error on that read, as a real flaky bus would give.
+"""
+
+from __future__ import annotations
+
+import errno
+import threading
+import time
+
+import msgspec
+import numpy as np
+
+from drivers.bno055 import ACC_DATA, BASE_ADDRESS, TIP_ADDRESS
+from model.parameters import NOMINAL
+from schemas import SimTruth
+from sim.devices.ads1263 import Ads1263Emulator
+from sim.devices.bno055 import Bno055Emulator
+from sim.devices.i2c_bus import EmulatedSMBus
+from sim.scenario import Scenario
+from sim.sensors import ImuModel, TrueState, WireModel
+
+#: noise is pre-drawn per sample: streams hold 10 minutes and then repeat (memory stays small)
+LONG_RUN_S = 600.0
+
+
+def true_joint(scenario: Scenario):  # noqa: ANN201
+    t = scenario.truth
+    return NOMINAL.scaled(stiffness=t.stiffness_scale, damping=t.damping_scale,
+                          alpha=t.alpha_scale)
+
+
+class TruthFollower:
+    """The newest sim/truth, extrapolated to a read time."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.truth: SimTruth | None = None
+
+    def on_truth(self, _key: str, message: SimTruth) -> None:
+        with self.lock:
+            self.truth = message
+
+    def state_at(self, t_s: float) -> TrueState | None:
+        with self.lock:
+            m = self.truth
+        if m is None:
+            return None
+        dt = min(max(t_s - m.t_ns * 1e-9, 0.0), 0.05)
+        q = m.theta_rad + m.omega_rps * dt + 0.5 * m.alpha_rps2 * dt * dt
+        return TrueState(t_s, q, m.omega_rps + m.alpha_rps2 * dt, m.alpha_rps2, m.pressure_pa)
+
+
+def _long(scenario: Scenario) -> Scenario:
+    return msgspec.structs.replace(scenario, duration_s=LONG_RUN_S,
+                                   timing=msgspec.structs.replace(scenario.timing, jitter_s=0.0))
+
+
+class _RefreshingBus(EmulatedSMBus):
+    def __init__(self, refresh) -> None:  # noqa: ANN001
+        super().__init__()
+        self.refresh = refresh
+
+    def read_i2c_block_data(self, address: int, register: int, length: int) -> list[int]:
+        if register == ACC_DATA and not self.refresh(address):
+            raise OSError(errno.EREMOTEIO, "Remote I/O error (simulated drop)")
+        return super().read_i2c_block_data(address, register, length)
+
+
+class ImuRig:
+    """Two BNO055 emulators (0x28 base, 0x29 tip) on one emulated I2C bus."""
+
+    def __init__(self, scenario: Scenario, truth: TruthFollower) -> None:
+        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
+        self.model = ImuModel(_long(scenario), true_joint(scenario),
+                              np.random.default_rng(seeds[0]))
+        self.truth = truth
+        self.start_s = time.time()
+        self.base = Bno055Emulator()
+        self.tip = Bno055Emulator()
+        self.bus = _RefreshingBus(self._refresh)
+        self.bus.attach(BASE_ADDRESS, self.base)
+        self.bus.attach(TIP_ADDRESS, self.tip)
+        self._k = -1
+        self._ok = True
+
+    def _refresh(self, address: int) -> bool:
+        now = time.time()
+        k = int((now - self.start_s) / self.model.stream.period_s) % self.model.stream.count
+        if k != self._k:  # one model sample feeds both chips
+            self._k = k
+            state = self.truth.state_at(now)
+            reading = self.model.read(k, state) if state is not None else None
+            self._ok = reading is not None
+            if reading is not None:
+                self.base.set_sample(reading.accel_base_mps2, reading.gyro_base_rps)
+                self.tip.set_sample(reading.accel_tip_mps2, reading.gyro_tip_rps)
+        return self._ok
+
+
+class WireRig:
+    """An ADS1263 emulator whose AIN0/AIN1 carry the two draw-wire pots' wipers."""
+
+    def __init__(self, scenario: Scenario, truth: TruthFollower, stroke_m: float,
+                 vref_v: float = 5.0) -> None:
+        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
+        self.model = WireModel(_long(scenario), true_joint(scenario),
+                               np.random.default_rng(seeds[1]))
+        self.truth = truth
+        self.stroke_m = stroke_m
+        self.vref_v = vref_v
+        self.start_s = time.time()
+        self.adc = Ads1263Emulator(vref_v=vref_v)
+        self.adc.inputs[10] = 0.0  # AINCOM at AVSS
+        self.dropped = False
+
+    def refresh(self) -> bool:
+        """Update the wipers for the current sample; False if the scenario drops it."""
+        now = time.time()
+        k = int((now - self.start_s) / self.model.stream.period_s) % self.model.stream.count
+        state = self.truth.state_at(now)
+        if state is None:
+            return False
+        reading = self.model.read(k, state)
+        if reading is None:
+            return False
+        self.adc.inputs[0] = reading.l1_m / self.stroke_m * self.vref_v
+        self.adc.inputs[1] = reading.l2_m / self.stroke_m * self.vref_v
+        return True
+
+
+class RefreshingSpi:
+    """The wire rig's ADC as an spidev-like object: selecting AIN0 starts a new sample."""
+
+    def __init__(self, rig: WireRig) -> None:
+        self.rig = rig
+
+    def xfer2(self, data: list[int]) -> list[int]:
+        if data[0] == 0x46 and data[2] >> 4 == 0 and not self.rig.refresh():  # WREG INPMUX
+            raise OSError(errno.EIO, "Input/output error (simulated drop)")
+        return self.rig.adc.xfer2(data)
+
+
+class ValveRig:
+    """pi-low's chips: an MCP4728 on an emulated I2C bus, and an ADS1263 reading the three
+    regulators' monitor outputs, which follow the simulated chamber pressures."""
+
+    def __init__(self, truth: TruthFollower, itv, monitor_inputs: list[int]) -> None:  # noqa: ANN001
+        from sim.devices.mcp4728 import Mcp4728Emulator
+
+        self.truth = truth
+        self.itv = itv
+        self.monitor_inputs = monitor_inputs
+        self.dac = Mcp4728Emulator()
+        self.bus = EmulatedSMBus()
+        self.bus.attach(0x60, self.dac)
+        self.adc = Ads1263Emulator()
+        self.spi = self
+
+    def xfer2(self, data: list[int]) -> list[int]:
+        if data[0] == 0x46:  # WREG INPMUX: a new monitor reading is about to be taken
+            state = self.truth.state_at(time.time())
+            if state is not None:
+                for ain, p in zip(self.monitor_inputs, state.pressure_pa, strict=True):
+                    self.adc.inputs[ain] = self.itv.monitor_volts(p)
+        return self.adc.xfer2(data)
