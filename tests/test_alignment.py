@@ -144,3 +144,28 @@ def test_a_frozen_channel_is_rejected_within_its_window():
     assert status[0.9] == "fused"
     assert status[1.2] == "fused"  # frozen for 0.2 s: not yet
     assert status[1.3] == "rejected"  # frozen for 0.3 s > 0.25 s
+
+
+def test_a_filter_that_lost_the_joint_reacquires_it():
+    """Start far off (as after a bad model or a bump): the gates reject the truth, then after
+    reacquire_after_s the filter restarts from the measurements instead of staying lost."""
+    core = _core()
+    hold = (0.0, 0.0, static_torque_balance(0.4, NOMINAL) / NOMINAL.alpha_nm_per_pa)
+    fused_late = False
+    for k in range(400):
+        t = k * 0.01
+        tiny = 1e-6 * (k % 7)
+        core.add_imu(t, 0.4 + tiny, 0.4, tiny)
+        core.add_wire(t, 0.4 - tiny)
+        core.add_pressure(t, hold)
+        if k == 5:
+            core.tick(t - 0.03)
+            core.estimators["ekf"].x = [-0.5, 0.0]  # lost
+            core.estimators["ekf"].P = [[1e-6, 0.0], [0.0, 1e-6]]
+        elif k > 5:
+            result = core.tick(t - 0.03)["ekf"]
+            if t > 2.0:
+                fused_late = result.rows["accel"].status == "fused"
+    assert core.reacquisitions == 1
+    assert fused_late
+    assert core.estimators["ekf"].x[0] == pytest.approx(0.4, abs=0.01)

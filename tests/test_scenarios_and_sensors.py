@@ -160,3 +160,14 @@ def test_pneumatic_lag_is_slower_deflating():
     plant = Plant(NOMINAL, lag)
     plant.advance(0.08, (0.0, 0.0, 1e5))
     assert plant.pressure_pa[2] == pytest.approx(up, rel=1e-9)
+
+
+def test_rest_calibration_stops_when_the_joint_moves():
+    tracker = ImuAngleTracker(calibration_s=2.0)
+    g = 9.8
+    for k in range(100):  # 1 s at rest, gyro bias 0.001
+        tracker.update(0.01 * k, (0, 0, g), (0, 0, 0), (0, 0, g), (-0.001, 0, 0))
+    assert not tracker.calibrated
+    tracker.update(1.0, (0, 0, g), (0, 0, 0), (0, -0.5, g), (-0.4, 0, 0))  # it moves
+    assert tracker.calibrated and tracker.ended_by_motion
+    assert tracker.gyro_bias_rps == pytest.approx(0.001)

@@ -81,6 +81,9 @@ class FusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     rekf: RekfTuning = msgspec.field(default_factory=RekfTuning)
     sensors: dict[str, SensorSettings] = msgspec.field(default_factory=_default_sensors)
     pressure_max_gap_s: float = 0.2
+    #: when every angle row has failed its gate for this long, the filter has lost the joint
+    #: (a gate locks out the truth once the estimate is off): restart it from the measurements
+    reacquire_after_s: float = 1.0
 
 
 #: measurement rows: name -> (channel, component, state index it measures)
@@ -133,6 +136,8 @@ class FusionCore:
         self.t_s: float | None = None  # the time the estimates refer to
         self.rejected_counts: dict[str, int] = {name: 0 for name in ROWS}
         self.missing_input = 0
+        self.reacquisitions = 0
+        self._gated_since: dict[str, float | None] = {name: None for name in self.estimators}
 
     # ---- input -----------------------------------------------------------------------------
 
@@ -184,6 +189,29 @@ class FusionCore:
             rows.append(Row(name, value[component], index, cfg.std * cfg.std, cfg.gate_nis))
         return rows, missing, newest
 
+    def _start_from(self, est: Estimator, rows: list[Row]) -> None:
+        """Put an estimator on the measurements: mean angle, measured rate, initial P."""
+        angles = [r.z for r in rows if r.index == ANGLE]
+        rates = [r.z for r in rows if r.index == RATE]
+        est.x = [sum(angles) / len(angles), rates[0] if rates else 0.0]
+        t = self.settings.tuning
+        est.P = [[t.initial_angle_var_rad2, 0.0], [0.0, t.initial_rate_var_rad2_per_s2]]
+
+    def _watch_gates(self, name: str, est: Estimator, t_s: float, rows: list[Row],
+                     results: list[RowResult]) -> None:
+        """Restart an estimator whose every angle row has been gated out for too long."""
+        angle_results = [r for r, row in zip(results, rows, strict=True) if row.index == ANGLE]
+        if not angle_results or any(r.status == "fused" for r in angle_results):
+            self._gated_since[name] = None
+            return
+        since = self._gated_since[name]
+        if since is None:
+            self._gated_since[name] = t_s
+        elif t_s - since >= self.settings.reacquire_after_s:
+            self._start_from(est, rows)
+            self._gated_since[name] = None
+            self.reacquisitions += 1
+
     def _input_at(self, t_s: float) -> tuple[float, float, float]:
         found = self.channels["pressure"].latest_before(t_s)
         if found is None:
@@ -199,9 +227,8 @@ class FusionCore:
             angles = [r.z for r in rows if r.index == ANGLE]
             if not angles:
                 return {}  # wait for a first angle: a filter started far off gates out the truth
-            rates = [r.z for r in rows if r.index == RATE]
             for est in self.estimators.values():
-                est.x = [sum(angles) / len(angles), rates[0] if rates else 0.0]
+                self._start_from(est, rows)
             self.t_s = t_est_s
             return {}
         if t_est_s <= self.t_s:
@@ -220,8 +247,10 @@ class FusionCore:
             newest = max(newest, stamp)
             for name, est in self.estimators.items():
                 est.predict(u, dt, rows)
-                for result in est.update(rows):
+                row_results = est.update(rows)
+                for result in row_results:
                     last_rows[name][result.name] = result
+                self._watch_gates(name, est, t1, rows, row_results)
                 for row_name, why in missing.items():
                     status = "rejected" if why == "frozen" else "absent"
                     last_rows[name][row_name] = RowResult(row_name, status, 0.0, 0.0, 0.0)

@@ -5,7 +5,10 @@ Pure logic (no Zenoh): used by the imu service and by ``softfuse eval`` alike.
 The thesis matched the IMUs' orientations at the origin before each run. ``ImuAngleTracker``
 does the same from data: while ``calibration_s`` has not passed since the first sample (the
 robot rests), it averages the accelerometer angle and the relative gyro rate; afterwards it
-subtracts those offsets (the tip's mounting misalignment and the gyro's bias at rest).
+subtracts those offsets (the tip's mounting misalignment and the gyro's bias at rest). If the
+joint moves before the window ends (the relative rate departs from its running mean by more
+than ``motion_rps``), the calibration ends there with what it has: offsets averaged over a
+moving joint would be wrong.
 """
 
 from __future__ import annotations
@@ -43,9 +46,12 @@ class ImuAngleTracker:
     """
 
     def __init__(
-        self, calibration_s: float = 2.0, base: Mount = THESIS_MOUNT, tip: Mount = THESIS_MOUNT
+        self, calibration_s: float = 2.0, base: Mount = THESIS_MOUNT, tip: Mount = THESIS_MOUNT,
+        motion_rps: float = 0.05,
     ) -> None:
         self.calibration_s = calibration_s
+        self.motion_rps = motion_rps
+        self.ended_by_motion = False
         self.base = base
         self.tip = tip
         self._t0: float | None = None
@@ -67,13 +73,17 @@ class ImuAngleTracker:
         if self._t0 is None:
             self._t0 = t_s
         if not self.calibrated:
-            self._sum_accel += raw_angle
-            self._sum_rate += raw_rate
-            self._n += 1
-            self.accel_offset_rad = self._sum_accel / self._n
-            self.gyro_bias_rps = self._sum_rate / self._n
-            if t_s - self._t0 >= self.calibration_s:
-                self.calibrated = True
+            if self._n >= 10 and abs(raw_rate - self.gyro_bias_rps) > self.motion_rps:
+                self.calibrated = True  # the joint moved: keep the offsets measured at rest
+                self.ended_by_motion = True
+            else:
+                self._sum_accel += raw_angle
+                self._sum_rate += raw_rate
+                self._n += 1
+                self.accel_offset_rad = self._sum_accel / self._n
+                self.gyro_bias_rps = self._sum_rate / self._n
+                if t_s - self._t0 >= self.calibration_s:
+                    self.calibrated = True
         rate = raw_rate - self.gyro_bias_rps
         if self._t_last is not None and t_s > self._t_last:
             # trapezoidal integration of the relative rate between samples
