@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
         "processes; prints live figures and a final table of messages sent and received.",
     )
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
-                   help="stop after S seconds (default 30; Ctrl-C stops earlier)")
+                   help="run the experiment for S seconds of plant time (default 30; Ctrl-C stops "
+                   "earlier)")
     p.add_argument("--scenario", default="sine25", metavar="NAME",
                    help="open-loop scenario of the scenario file (default sine25)")
     p.add_argument("--scenarios", dest="scenarios_file", metavar="FILE",

@@ -86,14 +86,21 @@ class Observer:
             parts.append(f"{name}: {rate:.0f} msg/s")
         return " | ".join(parts)
 
-    def rmse_deg(self, window_s: float | None = None, skip_s: float = 0.0) -> float | None:
-        """RMSE of the estimates against sim/truth interpolated at their times."""
+    def plant_time_s(self) -> float:
+        """How long the simulated experiment has run (first to newest sim/truth)."""
+        with self.lock:
+            return self.truth_t[-1] - self.truth_t[0] if self.truth_t else 0.0
+
+    def rmse_deg(self, window_s: float | None = None, skip_s: float = 0.0,
+                 until_s: float = math.inf) -> float | None:
+        """RMSE of the estimates against sim/truth interpolated at their times, over
+        [skip_s, until_s] of the experiment (or its last ``window_s``)."""
         with self.lock:
             tt, tq = np.array(self.truth_t), np.array(self.truth_q)
             et, eq = np.array(self.est_t), np.array(self.est_q)
         if len(tt) < 2 or len(et) == 0:
             return None
-        mask = (et >= tt[0]) & (et <= tt[-1]) & (et >= tt[0] + skip_s)
+        mask = (et >= tt[0] + skip_s) & (et <= min(tt[-1], tt[0] + until_s))
         if window_s is not None:
             mask &= et >= et[-1] - window_s
         if not mask.any():
@@ -173,7 +180,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
                     if now >= next_print and not as_json:
                         print(observer.line(now - started), flush=True)
                         next_print += 2.0
-                    if now - started >= duration_s:
+                    # the experiment's clock is the plant's: it starts last, after the services
+                    if observer.plant_time_s() >= duration_s or now - started > duration_s + 60:
                         break
                 # services publish a last Health when they stop: stop them, then read it
                 supervisor.stop_all()
@@ -183,7 +191,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     finally:
         supervisor.stop_all()
     table = observer.messages()
-    rmse = observer.rmse_deg(skip_s=scenario.settle_s + 3.0)  # after the imu's rest alignment
+    # the window softfuse eval uses: [settle_s, duration] of the experiment
+    rmse = observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s)
     lat = np.array(observer.latency_ms)
     latency = ({"estimate_p50": round(float(np.percentile(lat, 50)), 3),
                 "estimate_p99": round(float(np.percentile(lat, 99)), 3)} if lat.size else {})

@@ -66,7 +66,7 @@ def _default_sensors() -> dict[str, SensorSettings]:
         "accel": SensorSettings(std=0.02),
         "gyro": SensorSettings(use=False, std=0.02),
         "gyro_rate": SensorSettings(std=0.003, gate_nis=math.inf),
-        "wire": SensorSettings(std=0.08),
+        "wire": SensorSettings(std=0.12),
     }
 
 

@@ -4,8 +4,12 @@ Pure logic (no Zenoh): used by the imu service and by ``softfuse eval`` alike.
 
 The thesis matched the IMUs' orientations at the origin before each run. ``ImuAngleTracker``
 does the same from data: while ``calibration_s`` has not passed since the first sample (the
-robot rests), it averages the accelerometer angle and the relative gyro rate; afterwards it
-subtracts those offsets (the tip's mounting misalignment and the gyro's bias at rest). If the
+robot rests), it takes the trimmed mean of the accelerometer angle (model.rest_calibration:
+one accelerometer spike would shift a plain mean by tenths of a degree) and the plain mean of
+the relative gyro rate (the gyro has no such spikes, and its 1/900 rad/s steps are of the
+size of its noise: a trimmed mean of so coarsely quantised values is biased, the plain mean
+is not); afterwards it subtracts those offsets (the tip's mounting misalignment and the gyro's
+bias at rest). If the
 joint moves before the window ends (the relative rate departs from its running mean by more
 than ``motion_rps``), the calibration ends there with what it has: offsets averaged over a
 moving joint would be wrong.
@@ -16,6 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from model.rest_calibration import trimmed_mean
 from model.sensor_geometry import THESIS_MOUNT, Mount, accel_angle_rad, gyro_relative_rate_rps
 
 Vec3 = tuple[float, float, float]
@@ -57,8 +62,8 @@ class ImuAngleTracker:
         self._t0: float | None = None
         self._t_last: float | None = None
         self._rate_last = 0.0
-        self._sum_accel = 0.0
-        self._sum_rate = 0.0
+        self._angles: list[float] = []
+        self._rates: list[float] = []
         self._n = 0
         self.accel_offset_rad = 0.0
         self.gyro_bias_rps = 0.0
@@ -77,11 +82,11 @@ class ImuAngleTracker:
                 self.calibrated = True  # the joint moved: keep the offsets measured at rest
                 self.ended_by_motion = True
             else:
-                self._sum_accel += raw_angle
-                self._sum_rate += raw_rate
+                self._angles.append(raw_angle)
+                self._rates.append(raw_rate)
                 self._n += 1
-                self.accel_offset_rad = self._sum_accel / self._n
-                self.gyro_bias_rps = self._sum_rate / self._n
+                self.accel_offset_rad = trimmed_mean(self._angles)
+                self.gyro_bias_rps = sum(self._rates) / len(self._rates)
                 if t_s - self._t0 >= self.calibration_s:
                     self.calibrated = True
         rate = raw_rate - self.gyro_bias_rps

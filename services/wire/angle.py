@@ -5,11 +5,12 @@ Pure logic (no Zenoh): used by the wire service and by ``softfuse eval`` alike.
 
 from __future__ import annotations
 
+from model.rest_calibration import trimmed_mean
 from model.sensor_geometry import wire_angle_rad
 
 
 class WireAngleTracker:
-    """theta_wire = (L1 - L2) / (2 d_r) minus its mean over the first ``calibration_s``."""
+    """theta_wire = (L1 - L2) / (2 d_r) minus its trimmed mean over the first ``calibration_s``."""
 
     def __init__(self, radial_distance_m: float, calibration_s: float = 2.0) -> None:
         if not radial_distance_m > 0.0:
@@ -19,17 +20,15 @@ class WireAngleTracker:
         self.calibrated = calibration_s <= 0.0
         self.offset_rad = 0.0
         self._t0: float | None = None
-        self._sum = 0.0
-        self._n = 0
+        self._raw: list[float] = []
 
     def update(self, t_s: float, l1_m: float, l2_m: float) -> float:
         raw = wire_angle_rad(l1_m, l2_m, self.radial_distance_m)
         if self._t0 is None:
             self._t0 = t_s
         if not self.calibrated:
-            self._sum += raw
-            self._n += 1
-            self.offset_rad = self._sum / self._n
+            self._raw.append(raw)
+            self.offset_rad = trimmed_mean(self._raw)
             if t_s - self._t0 >= self.calibration_s:
                 self.calibrated = True
         return raw - self.offset_rad

@@ -24,8 +24,9 @@ from sim.devices.i2c_bus import EmulatedSMBus
 from sim.scenario import Scenario
 from sim.sensors import ImuModel, TrueState, WireModel
 
-#: noise is pre-drawn per sample: streams hold 10 minutes and then repeat (memory stays small)
-LONG_RUN_S = 600.0
+#: Noise is pre-drawn per sample over the scenario's duration, exactly as ``softfuse eval``
+#: draws it (same seed, same sample index, same numbers), so the distributed run and the
+#: offline run see the same sensor errors; past the duration the streams repeat.
 
 
 def true_joint(scenario: Scenario):  # noqa: ANN201
@@ -40,23 +41,29 @@ class TruthFollower:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.truth: SimTruth | None = None
+        self.start_s = 0.0  # the plant's start, once its first truth arrives
 
     def on_truth(self, _key: str, message: SimTruth) -> None:
         with self.lock:
+            if self.truth is None:
+                self.start_s = message.t_ns * 1e-9  # scenario time 0 (faults count from it)
             self.truth = message
 
     def state_at(self, t_s: float) -> TrueState | None:
+        """The true state at epoch time t_s, its time counted from the plant's start."""
         with self.lock:
             m = self.truth
         if m is None:
             return None
         dt = min(max(t_s - m.t_ns * 1e-9, 0.0), 0.05)
         q = m.theta_rad + m.omega_rps * dt + 0.5 * m.alpha_rps2 * dt * dt
-        return TrueState(t_s, q, m.omega_rps + m.alpha_rps2 * dt, m.alpha_rps2, m.pressure_pa)
+        return TrueState(t_s - self.start_s, q, m.omega_rps + m.alpha_rps2 * dt, m.alpha_rps2,
+                         m.pressure_pa)
 
 
-def _long(scenario: Scenario) -> Scenario:
-    return msgspec.structs.replace(scenario, duration_s=LONG_RUN_S,
+def _real_time(scenario: Scenario) -> Scenario:
+    """The scenario's errors without simulated stamp jitter: real time brings its own."""
+    return msgspec.structs.replace(scenario,
                                    timing=msgspec.structs.replace(scenario.timing, jitter_s=0.0))
 
 
@@ -76,10 +83,9 @@ class ImuRig:
 
     def __init__(self, scenario: Scenario, truth: TruthFollower) -> None:
         seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = ImuModel(_long(scenario), true_joint(scenario),
+        self.model = ImuModel(_real_time(scenario), true_joint(scenario),
                               np.random.default_rng(seeds[0]))
         self.truth = truth
-        self.start_s = time.time()
         self.base = Bno055Emulator()
         self.tip = Bno055Emulator()
         self.bus = _RefreshingBus(self._refresh)
@@ -90,10 +96,13 @@ class ImuRig:
 
     def _refresh(self, address: int) -> bool:
         now = time.time()
-        k = int((now - self.start_s) / self.model.stream.period_s) % self.model.stream.count
+        state = self.truth.state_at(now)
+        if state is None:
+            return False
+        # sample index on the plant's clock, as in softfuse eval: same k, same sensor errors
+        k = int(state.t_s / self.model.stream.period_s) % self.model.stream.count
         if k != self._k:  # one model sample feeds both chips
             self._k = k
-            state = self.truth.state_at(now)
             reading = self.model.read(k, state) if state is not None else None
             self._ok = reading is not None
             if reading is not None:
@@ -108,12 +117,11 @@ class WireRig:
     def __init__(self, scenario: Scenario, truth: TruthFollower, stroke_m: float,
                  vref_v: float = 5.0) -> None:
         seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = WireModel(_long(scenario), true_joint(scenario),
+        self.model = WireModel(_real_time(scenario), true_joint(scenario),
                                np.random.default_rng(seeds[1]))
         self.truth = truth
         self.stroke_m = stroke_m
         self.vref_v = vref_v
-        self.start_s = time.time()
         self.adc = Ads1263Emulator(vref_v=vref_v)
         self.adc.inputs[10] = 0.0  # AINCOM at AVSS
         self.dropped = False
@@ -121,10 +129,10 @@ class WireRig:
     def refresh(self) -> bool:
         """Update the wipers for the current sample; False if the scenario drops it."""
         now = time.time()
-        k = int((now - self.start_s) / self.model.stream.period_s) % self.model.stream.count
         state = self.truth.state_at(now)
         if state is None:
             return False
+        k = int(state.t_s / self.model.stream.period_s) % self.model.stream.count
         reading = self.model.read(k, state)
         if reading is None:
             return False
