@@ -12,7 +12,6 @@ import errno
 import threading
 import time
 
-import msgspec
 import numpy as np
 
 from drivers.bno055 import ACC_DATA, BASE_ADDRESS, TIP_ADDRESS
@@ -26,7 +25,8 @@ from sim.sensors import ImuModel, TrueState, WireModel
 
 #: Noise is pre-drawn per sample over the scenario's duration, exactly as ``softfuse eval``
 #: draws it (same seed, same sample index, same numbers), so the distributed run and the
-#: offline run see the same sensor errors; past the duration the streams repeat.
+#: offline run see the same sensor errors; past the duration the streams repeat. The models'
+#: simulated time stamps are not used: the services stamp their samples on the real clock.
 
 
 def true_joint(scenario: Scenario):  # noqa: ANN201
@@ -61,12 +61,6 @@ class TruthFollower:
                          m.pressure_pa)
 
 
-def _real_time(scenario: Scenario) -> Scenario:
-    """The scenario's errors without simulated stamp jitter: real time brings its own."""
-    return msgspec.structs.replace(scenario,
-                                   timing=msgspec.structs.replace(scenario.timing, jitter_s=0.0))
-
-
 class _RefreshingBus(EmulatedSMBus):
     def __init__(self, refresh) -> None:  # noqa: ANN001
         super().__init__()
@@ -83,7 +77,7 @@ class ImuRig:
 
     def __init__(self, scenario: Scenario, truth: TruthFollower) -> None:
         seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = ImuModel(_real_time(scenario), true_joint(scenario),
+        self.model = ImuModel(scenario, true_joint(scenario),
                               np.random.default_rng(seeds[0]))
         self.truth = truth
         self.base = Bno055Emulator()
@@ -117,7 +111,7 @@ class WireRig:
     def __init__(self, scenario: Scenario, truth: TruthFollower, stroke_m: float,
                  vref_v: float = 5.0) -> None:
         seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = WireModel(_real_time(scenario), true_joint(scenario),
+        self.model = WireModel(scenario, true_joint(scenario),
                                np.random.default_rng(seeds[1]))
         self.truth = truth
         self.stroke_m = stroke_m
