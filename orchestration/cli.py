@@ -21,9 +21,11 @@ DESCRIPTION = """\
 softfuse: bending estimation (REKF over IMUs and draw-wire sensors) and LQG control of a
 pneumatic soft robot joint, as Zenoh microservices.
 
-Built so far: the message contract, the service runtime, the PCC model, the simulated plant, the
-monitor, and the deployment tools below. Not built yet: sensors, fusion, control, valves
-({}).""".format(", ".join(PLANNED))
+Built so far: the message contract, the service runtime, the PCC model and its estimators
+(REKF, EKF, UKF, kinematic KF), the imu, wire, valves, fusion and monitor services over real
+or emulated chips, the simulated robot, and the tools below. Not built yet: {}.""".format(
+    ", ".join(PLANNED)
+)
 
 
 def _run_help() -> str:
