@@ -1,0 +1,105 @@
+"""The valve service as a process: commands pass clamped, silence and EStop vent, SIGTERM vents."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+
+from conftest import wait_until
+from model.parameters import PSI_TO_PA
+from orchestration.supervisor import wait_for_tcp
+from schemas import (
+    EStop,
+    EStopAction,
+    PressureCommand,
+    SchemaError,
+    ValveState,
+    ValveStatus,
+    decode,
+    encode,
+    keys,
+)
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
+from test_integration_processes import _spawn, _stop
+
+ROBOT = "valvetest"
+
+
+def test_valves_clamp_vent_on_silence_estop_and_sigterm(endpoint):
+    router = _spawn("router", "--listen", endpoint)
+    procs = [router]
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        valves = _spawn("run", "valves", "--robot", ROBOT, "--mode", "client", "--connect",
+                        endpoint)
+        procs.append(valves)
+        statuses: list[ValveStatus] = []
+        lock = threading.Lock()
+
+        def on_status(sample: zenoh.Sample) -> None:
+            try:
+                m = decode(str(sample.key_expr), sample.payload.to_bytes())
+            except SchemaError as exc:
+                raise AssertionError(str(exc)) from exc
+            with lock:
+                statuses.append(m)
+
+        def latest() -> ValveStatus | None:
+            with lock:
+                return statuses[-1] if statuses else None
+
+        with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
+            sub = session.declare_subscriber(keys.full_key(ROBOT, keys.VALVES_STATUS), on_status)
+            cmd = session.declare_publisher(keys.full_key(ROBOT, keys.VALVES_COMMAND))
+            estop = session.declare_publisher(keys.full_key(ROBOT, keys.VALVES_ESTOP))
+            assert wait_until(lambda: latest() is not None, 10.0)
+            assert latest().state == ValveState.VENTED
+            p_max = latest().p_max_pa
+            assert p_max == 35 * PSI_TO_PA
+            # commands at 100 Hz asking for far too much on p3 and negative on p1
+            for _ in range(60):
+                cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=(-5e4, 0.0, 9e6),
+                                               t_source_ns=time.time_ns())))
+                time.sleep(0.01)
+            s = latest()
+            assert s.state == ValveState.ARMED
+            assert s.output_pa[0] == 0.0 and 0.0 < s.output_pa[2] <= p_max
+            # silence: vented within the 100 ms watchdog (+ a loop period + transport)
+            silence_started = time.monotonic()
+            assert wait_until(lambda: latest().state == ValveState.VENTED, 2.0)
+            vent_after = time.monotonic() - silence_started
+            assert latest().output_pa == (0.0, 0.0, 0.0)
+            assert "watchdog" in latest().reason
+            assert vent_after < 0.1 + 0.01 + 0.1
+            # estop holds against further commands until an explicit re-arm
+            estop.put(encode(EStop(t_ns=time.time_ns(), action=EStopAction.ENGAGE,
+                                   operator="alice", reason="test")))
+            assert wait_until(lambda: latest().state == ValveState.ESTOP, 2.0)
+            for _ in range(30):
+                cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=(1e5, 1e5, 1e5),
+                                               t_source_ns=0)))
+                time.sleep(0.01)
+            assert latest().state == ValveState.ESTOP and latest().output_pa == (0.0, 0.0, 0.0)
+            estop.put(encode(EStop(t_ns=time.time_ns(), action=EStopAction.REARM,
+                                   operator="alice")))
+            assert wait_until(lambda: latest().state == ValveState.VENTED, 2.0)
+            for _ in range(30):
+                cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=(0.0, 0.0, 1e5),
+                                               t_source_ns=0)))
+                time.sleep(0.01)
+            assert latest().state == ValveState.ARMED and latest().output_pa[2] > 0
+            # SIGTERM while armed: the last status says vented, outputs zero
+            assert _stop(valves) < 1.0
+            assert wait_until(lambda: latest().reason == "shutdown", 2.0)
+            assert latest().output_pa == (0.0, 0.0, 0.0)
+            print(f"\nwatchdog vent {vent_after * 1e3:.0f} ms after the last command")
+            for entity in (sub, cmd, estop):
+                entity.undeclare()
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
