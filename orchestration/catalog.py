@@ -12,10 +12,11 @@ SERVICES: dict[str, str] = {
     "imu": "services.imu.service",
     "wire": "services.wire.service",
     "valves": "services.valves.service",
+    "mocap": "services.mocap.service",
 }
 
 #: services of DESIGN.md that later issues build; named so the error can say so
-PLANNED = ("mocap", "lqg", "log")
+PLANNED = ("lqg", "log")
 
 
 class UnknownService(LookupError):

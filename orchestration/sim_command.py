@@ -28,7 +28,7 @@ import zenoh
 
 from orchestration.hosts import host_spec, load_deployment, router_command, service_command
 from orchestration.supervisor import Child, Supervisor
-from schemas import Health, SchemaError, SimTruth, StateEstimate, decode, keys
+from schemas import Health, MocapAngle, SchemaError, SimTruth, StateEstimate, decode, keys
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
 from sim.scenario import scenario_named
@@ -44,6 +44,8 @@ class Observer:
         self.undecodable = 0
         self.truth_t: list[float] = []
         self.truth_q: list[float] = []
+        self.mocap_t: list[float] = []
+        self.mocap_q: list[float] = []
         self.est_t: list[float] = []
         self.est_q: list[float] = []
         self.estimator = ""
@@ -63,6 +65,9 @@ class Observer:
                 self.truth_q.append(message.theta_rad)
             elif isinstance(message, Health):
                 self.health[message.service] = message
+            elif isinstance(message, MocapAngle) and message.tracking_valid:
+                self.mocap_t.append(message.t_ns * 1e-9)
+                self.mocap_q.append(message.theta_rad)
             elif isinstance(message, StateEstimate):
                 self.est_t.append(message.t_ns * 1e-9)
                 self.est_q.append(message.theta_rad)
@@ -92,15 +97,19 @@ class Observer:
             return self.truth_t[-1] - self.truth_t[0] if self.truth_t else 0.0
 
     def rmse_deg(self, window_s: float | None = None, skip_s: float = 0.0,
-                 until_s: float = math.inf) -> float | None:
-        """RMSE of the estimates against sim/truth interpolated at their times, over
-        [skip_s, until_s] of the experiment (or its last ``window_s``)."""
+                 until_s: float = math.inf, against: str = "truth") -> float | None:
+        """RMSE of the estimates against sim/truth (or mocap/angle) interpolated at their
+        times, over [skip_s, until_s] of the experiment (or its last ``window_s``)."""
         with self.lock:
-            tt, tq = np.array(self.truth_t), np.array(self.truth_q)
+            start = self.truth_t[0] if self.truth_t else 0.0
+            if against == "mocap":
+                tt, tq = np.array(self.mocap_t), np.array(self.mocap_q)
+            else:
+                tt, tq = np.array(self.truth_t), np.array(self.truth_q)
             et, eq = np.array(self.est_t), np.array(self.est_q)
         if len(tt) < 2 or len(et) == 0:
             return None
-        mask = (et >= tt[0] + skip_s) & (et <= min(tt[-1], tt[0] + until_s))
+        mask = (et >= start + skip_s) & (et <= min(tt[-1], start + until_s)) & (et >= tt[0])
         if window_s is not None:
             mask &= et >= et[-1] - window_s
         if not mask.any():
@@ -135,12 +144,13 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, "sim", source)
     params = {name: dict(values) for name, values in spec.params.items()}
-    for name in ("plant", "imu", "wire"):
+    for name in ("plant", "imu", "wire", "mocap"):
         params.setdefault(name, {})["scenario"] = scenario.name
         if scenarios_file:
             params[name]["scenarios_file"] = str(scenarios_file)
     offsets = scenario.timing.clock_offset_s
     params.setdefault("valves", {})["clock_offset_s"] = offsets.get("pi-low", 0.0)
+    params["mocap"]["clock_offset_s"] = offsets.get("mocap", 0.0)
     params.setdefault("fusion", {})["fusion_rate_hz"] = scenario.fusion_rate_hz
     if estimator:
         params["fusion"]["estimator"] = estimator
@@ -193,6 +203,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     table = observer.messages()
     # the window softfuse eval uses: [settle_s, duration] of the experiment
     rmse = observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s)
+    rmse_mocap = observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s,
+                                   against="mocap")
     lat = np.array(observer.latency_ms)
     latency = ({"estimate_p50": round(float(np.percentile(lat, 50)), 3),
                 "estimate_p99": round(float(np.percentile(lat, 99)), 3)} if lat.size else {})
@@ -201,13 +213,15 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
             "scenario": scenario.name,
             "duration_s": round(time.monotonic() - started, 3),
             "rmse_deg": {observer.estimator or "none": rmse},
+            "rmse_mocap_deg": {observer.estimator or "none": rmse_mocap},
             "latency_ms": latency,
             "messages": table,
         }))
     else:
         if rmse is not None:
-            print(f"\n{scenario.name}: {observer.estimator} RMSE against truth {rmse:.3f} deg "
-                  f"over {len(observer.est_t)} estimates")
+            against_mocap = f", against mocap {rmse_mocap:.3f} deg" if rmse_mocap else ""
+            print(f"\n{scenario.name}: {observer.estimator} RMSE against truth {rmse:.3f} deg"
+                  f"{against_mocap} over {len(observer.est_t)} estimates")
         if latency:
             print(f"acquisition -> estimate received, including the {0.03 * 1e3:.0f} ms "
                   f"alignment lag: p50 {latency['estimate_p50']} ms, "

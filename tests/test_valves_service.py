@@ -6,6 +6,7 @@ import threading
 import time
 
 import zenoh
+from test_integration_processes import _spawn, _stop
 
 from conftest import wait_until
 from model.parameters import PSI_TO_PA
@@ -23,7 +24,6 @@ from schemas import (
 )
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
-from test_integration_processes import _spawn, _stop
 
 ROBOT = "valvetest"
 

@@ -1,1 +1,1 @@
-"""mocap: NatNet -> mocap/{body}/pose and mocap/angle. Not yet built (devices issue)."""
+"""mocap: OptiTrack NatNet -> mocap/{body}/pose and mocap/angle (services.mocap.service)."""

@@ -1,0 +1,3 @@
+from services.mocap.service import main
+
+raise SystemExit(main())
