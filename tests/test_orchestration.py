@@ -122,7 +122,7 @@ def test_help_describes_what_exists():
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("run", "mocap"), "not built yet"),
+        (("run", "lqg"), "not built yet"),
         (("run", "teleport"), "no service named 'teleport'"),
         (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),
         (("run", "fusion", "--set", "estimator=pf"), "expected one of 'ekf', 'kf', 'rekf'"),

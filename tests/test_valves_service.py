@@ -59,11 +59,19 @@ def test_valves_clamp_vent_on_silence_estop_and_sigterm(endpoint):
             assert latest().state == ValveState.VENTED
             p_max = latest().p_max_pa
             assert p_max == 35 * PSI_TO_PA
-            # commands at 100 Hz asking for far too much on p3 and negative on p1
-            for _ in range(60):
-                cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=(-5e4, 0.0, 9e6),
-                                               t_source_ns=time.time_ns())))
-                time.sleep(0.01)
+            def command_until(pressure, done, timeout_s=3.0) -> bool:
+                """Command at 100 Hz until ``done()`` (status comes on changes and at 1 Hz)."""
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
+                    cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=pressure,
+                                                   t_source_ns=time.time_ns())))
+                    if done():
+                        return True
+                    time.sleep(0.01)
+                return False
+
+            # asking for far too much on p3 and a negative pressure on p1
+            assert command_until((-5e4, 0.0, 9e6), lambda: latest().output_pa[2] > 0)
             s = latest()
             assert s.state == ValveState.ARMED
             assert s.output_pa[0] == 0.0 and 0.0 < s.output_pa[2] <= p_max
@@ -86,11 +94,8 @@ def test_valves_clamp_vent_on_silence_estop_and_sigterm(endpoint):
             estop.put(encode(EStop(t_ns=time.time_ns(), action=EStopAction.REARM,
                                    operator="alice")))
             assert wait_until(lambda: latest().state == ValveState.VENTED, 2.0)
-            for _ in range(30):
-                cmd.put(encode(PressureCommand(t_ns=time.time_ns(), pressure_pa=(0.0, 0.0, 1e5),
-                                               t_source_ns=0)))
-                time.sleep(0.01)
-            assert latest().state == ValveState.ARMED and latest().output_pa[2] > 0
+            assert command_until((0.0, 0.0, 1e5), lambda: latest().output_pa[2] > 0)
+            assert latest().state == ValveState.ARMED
             # SIGTERM while armed: the last status says vented, outputs zero
             assert _stop(valves) < 1.0
             assert wait_until(lambda: latest().reason == "shutdown", 2.0)
