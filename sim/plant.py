@@ -106,13 +106,17 @@ class Plant:
         q, qd = self.x
         p1, p2, p3 = self.pressure_pa
         t_s = self.t_s
+        cached_h = -1.0
+        up_h = down_h = 0.0
         while remaining > 1e-12:
             h = self.substep_s if remaining > self.substep_s else remaining
             remaining -= h
             if schedule is not None:
                 c1, c2, c3 = schedule(t_s)
             # chambers: exact first-order step toward the set point, at h/2 and h
-            up_h, down_h = math.exp(-0.5 * h / inflate), math.exp(-0.5 * h / deflate)
+            if h != cached_h:
+                cached_h = h
+                up_h, down_h = math.exp(-0.5 * h / inflate), math.exp(-0.5 * h / deflate)
             f1 = up_h if c1 > p1 else down_h
             f2 = up_h if c2 > p2 else down_h
             f3 = up_h if c3 > p3 else down_h
