@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import msgspec
 
-from model.discretize import predict_state, step
+from model.discretize import model_constants, predict_state, step
 from model.parameters import NOMINAL, JointParameters
 
 Vec3 = tuple[float, float, float]
@@ -132,6 +132,7 @@ class Estimator:
     _q: Matrix = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
+        self._constants = model_constants(self.joint)
         if not self.P:
             self.P = [[self.tuning.initial_angle_var_rad2, 0.0],
                       [0.0, self.tuning.initial_rate_var_rad2_per_s2]]
@@ -225,7 +226,7 @@ class EKF(Estimator):
         self, u_pa: Vec3, dt_s: float
     ) -> tuple[float, float, float, float, float, float]:
         """f(x) and F = df/dx, flat: (q, q_dot, F00, F01, F10, F11). The model's one hook."""
-        return predict_state(self.x[0], self.x[1], u_pa, dt_s, self.joint)
+        return predict_state(self.x[0], self.x[1], u_pa, dt_s, self._constants)
 
     def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
         q, qd, f00, f01, f10, f11 = self.transition(u_pa, dt_s)
