@@ -13,6 +13,7 @@ SERVICES: dict[str, str] = {
     "wire": "services.wire.service",
     "valves": "services.valves.service",
     "mocap": "services.mocap.service",
+    "openloop": "services.openloop.service",
 }
 
 #: services of DESIGN.md that later issues build; named so the error can say so

@@ -33,12 +33,15 @@ from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
 from sim.scenario import scenario_named
 
+STARTUP_S = 4.0  # services start and the IMUs reset (0.65 s) well within this
+
 
 class Observer:
     """Collects sim/truth and every Health over a client session."""
 
-    def __init__(self) -> None:
+    def __init__(self, start_epoch_s: float | None = None) -> None:
         self.lock = threading.Lock()
+        self.start_epoch_s = start_epoch_s
         self.truth: SimTruth | None = None
         self.health: dict[str, Health] = {}
         self.undecodable = 0
@@ -91,17 +94,25 @@ class Observer:
             parts.append(f"{name}: {rate:.0f} msg/s")
         return " | ".join(parts)
 
-    def plant_time_s(self) -> float:
-        """How long the simulated experiment has run (first to newest sim/truth)."""
+    def start_s(self) -> float:
+        """The experiment's t = 0: given, or the first sim/truth."""
+        if self.start_epoch_s is not None:
+            return self.start_epoch_s
         with self.lock:
-            return self.truth_t[-1] - self.truth_t[0] if self.truth_t else 0.0
+            return self.truth_t[0] if self.truth_t else math.inf
+
+    def plant_time_s(self) -> float:
+        """How long the simulated experiment has run (t = 0 to the newest sim/truth)."""
+        with self.lock:
+            newest = self.truth_t[-1] if self.truth_t else -math.inf
+        return max(newest - self.start_s(), 0.0)
 
     def rmse_deg(self, window_s: float | None = None, skip_s: float = 0.0,
                  until_s: float = math.inf, against: str = "truth") -> float | None:
         """RMSE of the estimates against sim/truth (or mocap/angle) interpolated at their
         times, over [skip_s, until_s] of the experiment (or its last ``window_s``)."""
+        start = self.start_s()
         with self.lock:
-            start = self.truth_t[0] if self.truth_t else 0.0
             if against == "mocap":
                 tt, tq = np.array(self.mocap_t), np.array(self.mocap_q)
             else:
@@ -144,7 +155,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, "sim", source)
     params = {name: dict(values) for name, values in spec.params.items()}
-    for name in ("plant", "imu", "wire", "mocap"):
+    for name in ("plant", "imu", "wire", "mocap", "openloop"):
         params.setdefault(name, {})["scenario"] = scenario.name
         if scenarios_file:
             params[name]["scenarios_file"] = str(scenarios_file)
@@ -154,6 +165,11 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     params.setdefault("fusion", {})["fusion_rate_hz"] = scenario.fusion_rate_hz
     if estimator:
         params["fusion"]["estimator"] = estimator
+    # the experiment's t = 0: after every process is up and the sensors have calibrated on the
+    # resting robot; the open-loop waveform (rest_s, then the pressure) counts from here
+    start_epoch_s = time.time() + STARTUP_S
+    for name in ("openloop", "imu", "wire", "mocap"):
+        params.setdefault(name, {})["start_epoch_s"] = start_epoch_s
     spec = msgspec.structs.replace(spec, params=params)
     children = []
     if spec.router:
@@ -169,7 +185,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, on_signal)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
-    observer = Observer()
+    observer = Observer(start_epoch_s)
     started = time.monotonic()
     try:
         supervisor.start_all()

@@ -44,6 +44,7 @@ REGISTRY: dict[str, type[Message]] = {
     "valves/estop": EStop,
     "health/*": Health,
     "sim/truth": SimTruth,
+    "sim/regulators": PressureCommand,  # what the emulated DAC tells the simulated regulators
 }
 
 
@@ -92,6 +93,7 @@ VALVES_MEASURED = "valves/measured"
 VALVES_STATUS = "valves/status"
 VALVES_ESTOP = "valves/estop"
 SIM_TRUTH = "sim/truth"
+SIM_REGULATORS = "sim/regulators"
 
 
 def relative_key(key: str) -> str:

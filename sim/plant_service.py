@@ -1,18 +1,20 @@
 """The plant process: integrates the simulated joint in real time and publishes ``sim/truth``.
 
-The regulator set points come from the scenario's open-loop pressure waveform (p3 bends;
-p1 = p2 = 0). Taking them from the emulated DAC of the valve service instead is the next step
-(the devices issue); until then the valves' commands do not reach the simulated chambers.
+The regulator set points come either from the scenario's open-loop pressure waveform played
+here (p3 bends; p1 = p2 = 0), or, as in ``softfuse sim``, from the valve service's emulated DAC
+on ``sim/regulators``: then everything the valves' safety logic does reaches the chambers.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from typing import Literal
 
 import msgspec
 
 from model.parameters import NOMINAL, PSI_TO_PA
-from schemas import SimTruth, keys
+from schemas import PressureCommand, SimTruth, keys
 from services.runtime import Service, now_ns, run_service
 from sim.plant import Plant, PneumaticLag
 from sim.waveforms import pressure_waveform_pa
@@ -28,6 +30,9 @@ class PlantService(Service):
         rate_hz: float = 100.0  # sim/truth publication rate
         scenario: str = "sine25"  # truth scales, pneumatic lag and pressure waveform
         scenarios_file: str = ""  # "" = the packaged benchmark
+        # where the regulator set points come from: the scenario's waveform played here, or
+        # the valve service's emulated DAC (sim/regulators)
+        setpoints: Literal["waveform", "valves"] = "waveform"
 
     def __init__(self, node, params: Params) -> None:  # noqa: ANN001
         super().__init__(node, params)
@@ -44,15 +49,29 @@ class PlantService(Service):
         lag = PneumaticLag(inflate_tau_s=t.inflate_tau_s, deflate_tau_s=t.deflate_tau_s)
         self.plant = Plant(joint, lag)
         self.truth = node.publisher(keys.SIM_TRUTH, SimTruth)
+        self.lock = threading.Lock()
+        self.dac_setpoints: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        if params.setpoints == "valves":
+            node.subscribe(keys.SIM_REGULATORS, self._on_regulators)
+
+    def _on_regulators(self, _key: str, message: PressureCommand) -> None:
+        with self.lock:
+            self.dac_setpoints = message.pressure_pa
 
     def run(self) -> None:
         s = self.scenario
         amplitude_pa = min(s.amplitude_psi, s.p_max_psi) * PSI_TO_PA
         start = time.monotonic()
 
-        def command(t_s: float) -> tuple[float, float, float]:
+        def waveform(t_s: float) -> tuple[float, float, float]:
             return (0.0, 0.0, pressure_waveform_pa(t_s, s.waveform, amplitude_pa,
                                                    s.frequency_hz, s.rest_s))
+
+        def from_valves(_t_s: float) -> tuple[float, float, float]:
+            with self.lock:
+                return self.dac_setpoints
+
+        command = from_valves if self.params.setpoints == "valves" else waveform
 
         for _ in self.node.every(self.params.rate_hz):
             t_s = time.monotonic() - start

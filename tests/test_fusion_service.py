@@ -36,7 +36,10 @@ def test_fusion_service_estimates_and_drops_a_silent_sensor(endpoint):
     try:
         assert wait_for_tcp(endpoint, 10.0, threading.Event())
         fusion = _spawn("run", "fusion", "--robot", ROBOT, "--mode", "client", "--connect",
-                        endpoint, "--set", "estimator=rekf", "--set", "fusion_rate_hz=50.0")
+                        endpoint, "--set", "estimator=rekf", "--set", "fusion_rate_hz=50.0",
+                        # this test's publisher is a Python loop on a loaded 2-core machine:
+                        # a lag that rides out its stalls keeps every channel bracketed
+                        "--set", "lag_s=0.1")
         procs.append(fusion)
         estimates: list[StateEstimate] = []
         lock = threading.Lock()
@@ -101,7 +104,7 @@ def test_fusion_service_estimates_and_drops_a_silent_sensor(endpoint):
             assert status["wire"] == "fused" and status["accel"] == "fused"
             assert all(math.isfinite(s.nis) for s in e.sensors)
             # the estimate refers to now - lag; its newest sample is about lag newer
-            assert 0 < e.t_newest_sample_ns - e.t_ns < 0.1e9
+            assert 0 < e.t_newest_sample_ns - e.t_ns < 0.2e9
         for e in after:
             status = {s.name: s.status for s in e.sensors}
             assert status["wire"] == "absent"

@@ -40,6 +40,7 @@ class ImuParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     scenario: str = "sine25"  # emulated bus only: whose sensor errors to simulate
     scenarios_file: str = ""  # emulated bus only: "" = the packaged benchmark
     clock_offset_s: float = 0.0  # emulated bus only: this host's clock error
+    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 class ImuService(Service):
@@ -57,7 +58,7 @@ class ImuService(Service):
             from sim.scenario import scenario_named
 
             scenario = scenario_named(params.scenario, params.scenarios_file or None)
-            truth = TruthFollower()
+            truth = TruthFollower(params.start_epoch_s)
             node.subscribe(keys.SIM_TRUTH, truth.on_truth)
             self.rig = ImuRig(scenario, truth)
             bus, bus_name = self.rig.bus, "emulated-i2c"

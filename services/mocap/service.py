@@ -32,6 +32,7 @@ class MocapParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     scenario: str = "sine25"  # emulated server only
     scenarios_file: str = ""
     clock_offset_s: float = 0.0  # emulated server only: the mocap host's clock error
+    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 def bending_angle_rad(base_xyzw, tip_xyzw, axis) -> float:  # noqa: ANN001
@@ -56,7 +57,7 @@ class MocapService(Service):
             from sim.devices.rigs import MocapRig, TruthFollower
             from sim.scenario import scenario_named
 
-            truth = TruthFollower()
+            truth = TruthFollower(params.start_epoch_s)
             node.subscribe(keys.SIM_TRUTH, truth.on_truth)
             scenario = scenario_named(params.scenario, params.scenarios_file or None)
             self.rig = MocapRig(scenario, truth, params.base_id, params.tip_id)

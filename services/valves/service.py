@@ -70,6 +70,9 @@ class ValveService(Service):
         self.adc = Ads1263(spi, params.adc_bus)
         self.safety = ValveSafety(params.safety)
         self.measured = node.publisher(keys.VALVES_MEASURED, PressureMeasured)
+        # simulation only: what the emulated DAC tells the simulated regulators
+        self.regulators = (node.publisher(keys.SIM_REGULATORS, PressureCommand)
+                           if params.dac_bus == "emulated" else None)
         self.status = node.publisher(keys.VALVES_STATUS, ValveStatus)
         self.t_written_ns = 0
         node.subscribe(keys.VALVES_COMMAND, self._on_message)
@@ -89,6 +92,13 @@ class ValveService(Service):
         for channel, p in zip(self.params.dac_channels, output_pa, strict=True):
             self.dac.write_volts(channel, self.params.regulator.command_volts(p))
         self.t_written_ns = now_ns()
+        if self.regulators is not None:  # the chip's outputs, read back from the emulator
+            itv = self.params.regulator
+            set_points = [itv.pressure_from_command(self.rig.dac.volts(ch))
+                          for ch in self.params.dac_channels]
+            self.regulators.put(PressureCommand(
+                t_ns=self.t_written_ns, pressure_pa=(set_points[0], set_points[1], set_points[2]),
+                t_source_ns=self.safety.last_source_ns))
 
     def _publish_status(self) -> None:
         s = self.safety

@@ -28,6 +28,7 @@ class WireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     scenario: str = "sine25"  # emulated bus only
     scenarios_file: str = ""
     clock_offset_s: float = 0.0  # emulated bus only
+    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 class WireService(Service):
@@ -45,7 +46,7 @@ class WireService(Service):
             from sim.scenario import scenario_named
 
             scenario = scenario_named(params.scenario, params.scenarios_file or None)
-            truth = TruthFollower()
+            truth = TruthFollower(params.start_epoch_s)
             node.subscribe(keys.SIM_TRUTH, truth.on_truth)
             spi, name = RefreshingSpi(WireRig(scenario, truth, params.stroke_m)), "emulated-spi"
         else:

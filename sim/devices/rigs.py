@@ -38,14 +38,16 @@ def true_joint(scenario: Scenario):  # noqa: ANN201
 class TruthFollower:
     """The newest sim/truth, extrapolated to a read time."""
 
-    def __init__(self) -> None:
+    def __init__(self, start_epoch_s: float = 0.0) -> None:
         self.lock = threading.Lock()
         self.truth: SimTruth | None = None
-        self.start_s = 0.0  # the plant's start, once its first truth arrives
+        #: the experiment's t = 0 on the wall clock; 0: the plant's first sim/truth
+        self.fixed_start = bool(start_epoch_s)
+        self.start_s = start_epoch_s
 
     def on_truth(self, _key: str, message: SimTruth) -> None:
         with self.lock:
-            if self.truth is None:
+            if self.truth is None and not self.fixed_start:
                 self.start_s = message.t_ns * 1e-9  # scenario time 0 (faults count from it)
             self.truth = message
 

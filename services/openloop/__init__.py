@@ -1,0 +1,1 @@
+"""openloop: the scenario's pressure waveform as valves/command (the thesis's open-loop tests)."""

@@ -1,0 +1,3 @@
+from services.openloop.service import main
+
+raise SystemExit(main())
