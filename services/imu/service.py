@@ -18,6 +18,7 @@ from model.sensor_geometry import Mount
 from schemas import ImuAngles, ImuRaw, keys
 from services.imu.angles import ImuAngleTracker
 from services.runtime import Service, now_ns, run_service
+from sim.devices.rigs import EmulationParams, emulated_world
 
 log = logging.getLogger("softfuse")
 
@@ -29,7 +30,7 @@ class MountSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
 
-class ImuParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class ImuParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
     bus: str = "emulated"  # "emulated" or an I2C device path
     base_address: int = BASE_ADDRESS
     tip_address: int = TIP_ADDRESS
@@ -37,10 +38,6 @@ class ImuParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     calibration_s: float = 2.0  # the robot rests this long at start: offsets are measured
     base_mount: MountSettings = msgspec.field(default_factory=MountSettings)
     tip_mount: MountSettings = msgspec.field(default_factory=MountSettings)
-    scenario: str = "sine25"  # emulated bus only: whose sensor errors to simulate
-    scenarios_file: str = ""  # emulated bus only: "" = the packaged benchmark
-    clock_offset_s: float = 0.0  # emulated bus only: this host's clock error
-    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 class ImuService(Service):
@@ -54,12 +51,8 @@ class ImuService(Service):
         super().__init__(node, params)
         self.offset_ns = int(params.clock_offset_s * 1e9)
         if params.bus == "emulated":
-            from sim.devices.rigs import ImuRig, TruthFollower
-            from sim.scenario import scenario_named
-
-            scenario = scenario_named(params.scenario, params.scenarios_file or None)
-            truth = TruthFollower(params.start_epoch_s)
-            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+            from sim.devices.rigs import ImuRig
+            scenario, truth = emulated_world(node, params)
             self.rig = ImuRig(scenario, truth)
             bus, bus_name = self.rig.bus, "emulated-i2c"
         else:

@@ -10,18 +10,18 @@ from __future__ import annotations
 
 import logging
 
-import msgspec
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from drivers.natnet import COMMAND_PORT, DATA_PORT, NatNetClient
 from schemas import MocapAngle, MocapPose, keys
 from services.runtime import Service, now_ns, run_service
+from sim.devices.rigs import EmulationParams, emulated_world
 
 log = logging.getLogger("softfuse")
 
 
-class MocapParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class MocapParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
     server: str = "emulated"  # "emulated" or Motive's address
     command_port: int = COMMAND_PORT
     data_port: int = DATA_PORT  # 0: any free port (the emulated server replies to it)
@@ -29,10 +29,6 @@ class MocapParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     base_id: int = 1  # rigid body ids in Motive
     tip_id: int = 2
     bending_axis: tuple[float, float, float] = (-1.0, 0.0, 0.0)  # in the base body's frame
-    scenario: str = "sine25"  # emulated server only
-    scenarios_file: str = ""
-    clock_offset_s: float = 0.0  # emulated server only: the mocap host's clock error
-    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 def bending_angle_rad(base_xyzw, tip_xyzw, axis) -> float:  # noqa: ANN001
@@ -54,12 +50,8 @@ class MocapService(Service):
         server, command_port, data_port = params.server, params.command_port, params.data_port
         self.rig = None
         if server == "emulated":
-            from sim.devices.rigs import MocapRig, TruthFollower
-            from sim.scenario import scenario_named
-
-            truth = TruthFollower(params.start_epoch_s)
-            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
-            scenario = scenario_named(params.scenario, params.scenarios_file or None)
+            from sim.devices.rigs import MocapRig
+            scenario, truth = emulated_world(node, params)
             self.rig = MocapRig(scenario, truth, params.base_id, params.tip_id)
             server, command_port, data_port = "127.0.0.1", self.rig.server.command_port, 0
         self.client = NatNetClient(server, command_port, data_port,

@@ -6,17 +6,16 @@ other value is an SPI device path such as ``/dev/spidev0.0``. Nothing else diffe
 
 from __future__ import annotations
 
-import msgspec
-
 from drivers.ads1263 import AINCOM, Ads1263
 from drivers.buses import open_spi
 from drivers.errors import DeviceError
 from schemas import WireSample, keys
 from services.runtime import Service, now_ns, run_service
 from services.wire.angle import WireAngleTracker
+from sim.devices.rigs import EmulationParams, emulated_world
 
 
-class WireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class WireParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
     bus: str = "emulated"  # "emulated" or an SPI device path (/dev/spidev0.0)
     rate_hz: float = 100.0
     wire1_input: int = 0  # AIN of wire 1's wiper
@@ -25,10 +24,6 @@ class WireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     radial_distance_m: float = 0.025  # d_r of eq 3.8
     data_rate_sps: float = 1200.0  # two mux restarts per sample must fit in 1 / rate_hz
     calibration_s: float = 2.0
-    scenario: str = "sine25"  # emulated bus only
-    scenarios_file: str = ""
-    clock_offset_s: float = 0.0  # emulated bus only
-    start_epoch_s: float = 0.0  # emulated only: the experiment's t = 0 (0: the first truth)
 
 
 class WireService(Service):
@@ -42,12 +37,8 @@ class WireService(Service):
         super().__init__(node, params)
         self.offset_ns = int(params.clock_offset_s * 1e9)
         if params.bus == "emulated":
-            from sim.devices.rigs import RefreshingSpi, TruthFollower, WireRig
-            from sim.scenario import scenario_named
-
-            scenario = scenario_named(params.scenario, params.scenarios_file or None)
-            truth = TruthFollower(params.start_epoch_s)
-            node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+            from sim.devices.rigs import RefreshingSpi, WireRig
+            scenario, truth = emulated_world(node, params)
             spi, name = RefreshingSpi(WireRig(scenario, truth, params.stroke_m)), "emulated-spi"
         else:
             spi, name = open_spi(params.bus), params.bus

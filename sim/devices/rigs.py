@@ -12,11 +12,12 @@ import errno
 import threading
 import time
 
+import msgspec
 import numpy as np
 
 from drivers.bno055 import ACC_DATA, BASE_ADDRESS, TIP_ADDRESS
 from model.parameters import NOMINAL
-from schemas import SimTruth
+from schemas import SimTruth, keys
 from sim.devices.ads1263 import Ads1263Emulator
 from sim.devices.bno055 import Bno055Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
@@ -27,6 +28,25 @@ from sim.sensors import ImuModel, TrueState, WireModel
 #: draws it (same seed, same sample index, same numbers), so the distributed run and the
 #: offline run see the same sensor errors; past the duration the streams repeat. The models'
 #: simulated time stamps are not used: the services stamp their samples on the real clock.
+
+
+class EmulationParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """The parameters every device service has for its emulated bus (unused on hardware)."""
+
+    scenario: str = "sine25"  # whose sensor errors to simulate
+    scenarios_file: str = ""  # "" = the packaged benchmark
+    clock_offset_s: float = 0.0  # this host's clock error, added to the time stamps
+    start_epoch_s: float = 0.0  # the experiment's t = 0 on the wall clock (0: the first truth)
+
+
+def emulated_world(node, params: EmulationParams) -> tuple[Scenario, TruthFollower]:  # noqa: ANN001
+    """The scenario and a follower of the plant's sim/truth, subscribed on ``node``."""
+    from sim.scenario import scenario_named
+
+    scenario = scenario_named(params.scenario, params.scenarios_file or None)
+    truth = TruthFollower(params.start_epoch_s)
+    node.subscribe(keys.SIM_TRUTH, truth.on_truth)
+    return scenario, truth
 
 
 def true_joint(scenario: Scenario):  # noqa: ANN201
