@@ -19,7 +19,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from model.discretize import step
 from model.parameters import NOMINAL, PSI_TO_PA
 from services.fusion.core import FusionSettings
-from services.fusion.estimators import ANGLE, ESTIMATORS, RATE, REKF, Row
+from services.fusion.estimators import ANGLE, RATE, Row, make_estimator
 from sim.scenario import load_scenarios
 
 U = (0.0, 0.0, 20.0 * PSI_TO_PA)
@@ -61,11 +61,7 @@ def bench_steps(n: int = 20000, rounds: int = 5) -> dict[str, float]:
     rows = [_rows(k) for k in range(64)]
     steps = {}
     for name in ("rekf", "ekf", "ukf"):
-        cls = ESTIMATORS[name]
-        if cls is REKF:
-            est = cls(tuning=settings.tuning, rekf=settings.rekf)
-        else:
-            est = cls(tuning=settings.tuning)
+        est = make_estimator(name, settings.tuning, settings.rekf)
 
         def one(k: int, est=est) -> None:
             r = rows[k % 64]

@@ -99,14 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _up(host: str, hosts_file: str | None) -> int:
-    from orchestration.hosts import host_spec, load_deployment, router_command, service_command
-    from orchestration.supervisor import Child, Supervisor
+    from orchestration.hosts import host_processes, host_spec, load_deployment
+    from orchestration.supervisor import supervisor_for
 
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, host, source)
-    children = [Child("router", router_command(spec))] if spec.router else []
-    children += [Child(n, service_command(deployment, host, spec, n)) for n in spec.services]
-    supervisor = Supervisor(children, spec.router[0] if spec.router else None)
+    supervisor = supervisor_for(host_processes(deployment, host, spec),
+                                spec.router[0] if spec.router else None)
 
     def on_signal(_signum: int, _frame: Any) -> None:
         supervisor.stop.set()

@@ -8,7 +8,7 @@ import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 
-from orchestration.evaluation import SENSOR_NAMES, ClosedLoopNotAvailable, evaluate
+from orchestration.evaluation import SENSOR_NAMES, evaluate
 from services.fusion.core import FusionSettings
 from services.fusion.estimators import ESTIMATORS
 from sim.scenario import Scenario, load_scenarios, sweep_names
@@ -130,10 +130,7 @@ def run_eval(
                     _progress(i, len(work), row["name"])
     else:
         for i, job in enumerate(work, 1):
-            try:
-                rows.append(_one(job))
-            except ClosedLoopNotAvailable as exc:
-                skipped.append({"name": job[0].name, "reason": str(exc)})
+            rows.append(_one(job))
             if show:
                 _progress(i, len(work), job[0].name)
     if sweep_selected is not None:

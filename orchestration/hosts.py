@@ -99,3 +99,11 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     return repr(value)
+
+
+def host_processes(
+    deployment: Deployment, host: str, spec: HostSpec
+) -> list[tuple[str, list[str]]]:
+    """(name, argv) of every process of ``host``: its router first, if it runs one."""
+    out = [("router", router_command(spec))] if spec.router else []
+    return out + [(name, service_command(deployment, host, spec, name)) for name in spec.services]

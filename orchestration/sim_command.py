@@ -26,8 +26,8 @@ import msgspec
 import numpy as np
 import zenoh
 
-from orchestration.hosts import host_spec, load_deployment, router_command, service_command
-from orchestration.supervisor import Child, Supervisor
+from orchestration.hosts import host_processes, host_spec, load_deployment
+from orchestration.supervisor import supervisor_for
 from schemas import Health, MocapAngle, SchemaError, SimTruth, StateEstimate, decode, keys
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
@@ -171,13 +171,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     for name in ("openloop", "imu", "wire", "mocap"):
         params.setdefault(name, {})["start_epoch_s"] = start_epoch_s
     spec = msgspec.structs.replace(spec, params=params)
-    children = []
-    if spec.router:
-        children.append(Child("router", router_command(spec)))
-    children += [
-        Child(name, service_command(deployment, "sim", spec, name)) for name in spec.services
-    ]
-    supervisor = Supervisor(children, spec.router[0] if spec.router else None)
+    supervisor = supervisor_for(host_processes(deployment, "sim", spec),
+                                spec.router[0] if spec.router else None)
 
     def on_signal(_signum: int, _frame: Any) -> None:
         supervisor.stop.set()

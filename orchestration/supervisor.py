@@ -137,3 +137,10 @@ class Supervisor:
                     log.error("%s did not stop within %.1f s; killing it", child.name, grace_s)
                     child.process.kill()
                     child.process.wait()
+
+
+def supervisor_for(
+    processes: list[tuple[str, list[str]]], router_endpoint: str | None
+) -> Supervisor:
+    """A supervisor over ``processes`` (orchestration.hosts.host_processes)."""
+    return Supervisor([Child(name, argv) for name, argv in processes], router_endpoint)

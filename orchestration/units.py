@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import shlex
 
-from orchestration.hosts import Deployment, HostSpec, router_command, service_command
+from orchestration.hosts import Deployment, HostSpec, host_processes
 
 TEMPLATE = """\
 [Unit]
@@ -29,16 +29,11 @@ WantedBy=multi-user.target
 
 def units(deployment: Deployment, host: str, spec: HostSpec) -> dict[str, str]:
     """File name -> unit text, one per service (and the router where the host runs one)."""
-    out = {}
-    after = ""
-    if spec.router:
-        out["softfuse-router.service"] = TEMPLATE.format(
-            name="router", host=host, after="", exec_start=shlex.join(router_command(spec))
+    after = " softfuse-router.service" if spec.router else ""
+    return {
+        f"softfuse-{name}.service": TEMPLATE.format(
+            name=name, host=host, after="" if name == "router" else after,
+            exec_start=shlex.join(argv),
         )
-        after = " softfuse-router.service"
-    for name in spec.services:
-        argv = service_command(deployment, host, spec, name)
-        out[f"softfuse-{name}.service"] = TEMPLATE.format(
-            name=name, host=host, after=after, exec_start=shlex.join(argv)
-        )
-    return out
+        for name, argv in host_processes(deployment, host, spec)
+    }

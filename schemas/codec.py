@@ -74,15 +74,22 @@ def decode(key: str, data: bytes) -> Message:
     return decode_as(cls, data, key)
 
 
-def _schema_error(key: str, text: str) -> SchemaError:
-    # msgspec appends " - at `$.path`"; an error raised inside a nested struct's
-    # __post_init__ carries its own suffix before the outer one: join them outermost first.
+def validation_location(text: str) -> tuple[str, str]:
+    """Split a msgspec ValidationError message into (problem, field path).
+
+    msgspec appends " - at `$.path`"; an error raised inside a nested struct's __post_init__
+    carries its own suffix before the outer one: they are joined outermost first. A missing
+    field is named in the path. The path is "" when the problem is the whole value.
+    """
     parts = _AT.findall(text)
     problem = _AT.split(text, maxsplit=1)[0]
     path = "".join(reversed(parts)).lstrip(".")
     missing = _MISSING.search(problem)
     if missing:
-        field = f"{path}.{missing.group('field')}" if path else missing.group("field")
-    else:
-        field = path or "<message>"
-    return SchemaError(key, field, problem)
+        path = f"{path}.{missing.group('field')}" if path else missing.group("field")
+    return problem, path
+
+
+def _schema_error(key: str, text: str) -> SchemaError:
+    problem, path = validation_location(text)
+    return SchemaError(key, path or "<message>", problem)

@@ -243,15 +243,24 @@ class PressureModel:
         return PressureReading(self.stream.stamp_s(k), truth.pressure_pa)
 
 
+STREAMS = ("imu", "wire", "mocap", "pressure")
+
+
+def stream_rng(scenario: Scenario, sensor: str) -> np.random.Generator:
+    """The random stream of one sensor: independent per sensor, fixed by the scenario's seed,
+    the same wherever the sensor is simulated (``softfuse eval`` or a device rig)."""
+    seeds = np.random.SeedSequence(scenario.seed).spawn(len(STREAMS))
+    return np.random.default_rng(seeds[STREAMS.index(sensor)])
+
+
 class SensorSuite:
     """Every sensor of one scenario, with independent seeded random streams."""
 
     def __init__(self, scenario: Scenario, joint: JointParameters):
-        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.imu = ImuModel(scenario, joint, np.random.default_rng(seeds[0]))
-        self.wire = WireModel(scenario, joint, np.random.default_rng(seeds[1]))
-        self.mocap = MocapModel(scenario, np.random.default_rng(seeds[2]))
-        self.pressure = PressureModel(scenario, np.random.default_rng(seeds[3]))
+        self.imu = ImuModel(scenario, joint, stream_rng(scenario, "imu"))
+        self.wire = WireModel(scenario, joint, stream_rng(scenario, "wire"))
+        self.mocap = MocapModel(scenario, stream_rng(scenario, "mocap"))
+        self.pressure = PressureModel(scenario, stream_rng(scenario, "pressure"))
 
     def models(self) -> dict[str, ImuModel | WireModel | MocapModel | PressureModel]:
         return {"imu": self.imu, "wire": self.wire, "mocap": self.mocap, "pressure": self.pressure}

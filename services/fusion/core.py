@@ -19,14 +19,13 @@ from model.parameters import NOMINAL, JointParameters
 from services.fusion.alignment import Channel
 from services.fusion.estimators import (
     ANGLE,
-    ESTIMATORS,
     RATE,
-    REKF,
     Estimator,
     FilterTuning,
     RekfTuning,
     Row,
     RowResult,
+    make_estimator,
 )
 
 CHI2_1DOF_999 = 10.828  # 99.9 % of a chi-square with one degree of freedom
@@ -118,12 +117,8 @@ class FusionCore:
         names = self.estimator_names or [self.settings.estimator]
         self.estimators: dict[str, Estimator] = {}
         for name in names:
-            cls = ESTIMATORS[name]
-            if cls is REKF:
-                est = cls(joint=self.joint, tuning=self.settings.tuning, rekf=self.settings.rekf)
-            else:
-                est = cls(joint=self.joint, tuning=self.settings.tuning)
-            self.estimators[name] = est
+            self.estimators[name] = make_estimator(name, self.settings.tuning,
+                                                   self.settings.rekf, self.joint)
         gap = {
             "imu": min(self.settings.sensors[r].max_gap_s for r in ("accel", "gyro", "gyro_rate")),
             "wire": self.settings.sensors["wire"].max_gap_s,

@@ -378,3 +378,12 @@ class UKF(Estimator):
 ESTIMATORS: dict[str, type[Estimator]] = {
     "rekf": REKF, "ekf": EKF, "ukf": UKF, "kf": KinematicKF,
 }
+
+
+def make_estimator(name: str, tuning: FilterTuning, rekf: RekfTuning,
+                   joint: JointParameters = NOMINAL) -> Estimator:
+    """The estimator called ``name`` (a key of ESTIMATORS) with the given tuning."""
+    cls = ESTIMATORS[name]
+    if cls is REKF:
+        return REKF(joint=joint, tuning=tuning, rekf=rekf)
+    return cls(joint=joint, tuning=tuning)

@@ -27,6 +27,8 @@ from typing import Any, Literal
 
 import msgspec
 
+from schemas.codec import validation_location
+
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
@@ -58,24 +60,16 @@ class ServiceConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     params: dict[str, Any] = {}
 
 
-_AT = re.compile(r" - at `\$\.?([^`]*)`")
-
-
 def convert_config(data: Any, cls: type, source: str, prefix: str = "") -> Any:
     try:
         return msgspec.convert(data, type=cls, strict=False)
     except msgspec.ValidationError as exc:
-        text = str(exc)
-        match = _AT.search(text)
-        field = match.group(1) if match else "<top level>"
-        problem = _AT.sub("", text)
+        problem, field = validation_location(str(exc))
         unknown = re.search(r"unknown field `([^`]+)`", problem)
         if unknown:
-            field = f"{field}.{unknown.group(1)}" if match else unknown.group(1)
+            field = f"{field}.{unknown.group(1)}" if field else unknown.group(1)
             problem = f"unknown field (allowed: {', '.join(_field_names(cls, field))})"
-        missing = re.search(r"missing required field `([^`]+)`", problem)
-        if missing:
-            field = f"{field}.{missing.group(1)}" if match else missing.group(1)
+        field = field or "<top level>"
         choices = _choices(cls, field)
         if choices:
             problem = f"{problem}; expected one of {', '.join(map(repr, choices))}"

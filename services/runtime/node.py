@@ -67,15 +67,18 @@ class Node:
         Robot name in ``softfuse/{robot}/...``.
     host : str
         Host name reported in Health.
+    stop : threading.Event, optional
+        Set to ask the service to stop (the process's signal handlers set it).
     """
 
-    def __init__(self, session: zenoh.Session, service: str, robot: str, host: str) -> None:
+    def __init__(self, session: zenoh.Session, service: str, robot: str, host: str,
+                 stop: threading.Event | None = None) -> None:
         self.session = session
         self.service = service
         self.robot = robot
         self.host = host
         self.stats = MessageStats()
-        self.stop = threading.Event()
+        self.stop = stop if stop is not None else threading.Event()
         self._started = time.monotonic()
         self._declared: list[Any] = []
         self._health_pub = TypedPublisher(self, keys.health(service), Health)

@@ -131,8 +131,7 @@ def run_service(cls: type[Service], argv: list[str] | None = None) -> int:
         if session is None:  # stopped while waiting for a router
             return 0
         with session:
-            node = Node(session, cls.NAME, config.robot, config.host)
-            node.stop = stop
+            node = Node(session, cls.NAME, config.robot, config.host, stop)
             try:
                 try:
                     service = cls(node, params)

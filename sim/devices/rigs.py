@@ -13,7 +13,6 @@ import threading
 import time
 
 import msgspec
-import numpy as np
 
 from drivers.bno055 import ACC_DATA, BASE_ADDRESS, TIP_ADDRESS
 from model.parameters import NOMINAL
@@ -22,7 +21,7 @@ from sim.devices.ads1263 import Ads1263Emulator
 from sim.devices.bno055 import Bno055Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
 from sim.scenario import Scenario
-from sim.sensors import ImuModel, TrueState, WireModel
+from sim.sensors import ImuModel, TrueState, WireModel, stream_rng
 
 #: Noise is pre-drawn per sample over the scenario's duration, exactly as ``softfuse eval``
 #: draws it (same seed, same sample index, same numbers), so the distributed run and the
@@ -98,9 +97,7 @@ class ImuRig:
     """Two BNO055 emulators (0x28 base, 0x29 tip) on one emulated I2C bus."""
 
     def __init__(self, scenario: Scenario, truth: TruthFollower) -> None:
-        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = ImuModel(scenario, true_joint(scenario),
-                              np.random.default_rng(seeds[0]))
+        self.model = ImuModel(scenario, true_joint(scenario), stream_rng(scenario, "imu"))
         self.truth = truth
         self.base = Bno055Emulator()
         self.tip = Bno055Emulator()
@@ -132,9 +129,7 @@ class WireRig:
 
     def __init__(self, scenario: Scenario, truth: TruthFollower, stroke_m: float,
                  vref_v: float = 5.0) -> None:
-        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = WireModel(scenario, true_joint(scenario),
-                               np.random.default_rng(seeds[1]))
+        self.model = WireModel(scenario, true_joint(scenario), stream_rng(scenario, "wire"))
         self.truth = truth
         self.stroke_m = stroke_m
         self.vref_v = vref_v
@@ -205,8 +200,7 @@ class MocapRig:
         from sim.devices.natnet_server import NatNetServer
         from sim.sensors import MocapModel
 
-        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
-        self.model = MocapModel(scenario, np.random.default_rng(seeds[2]))
+        self.model = MocapModel(scenario, stream_rng(scenario, "mocap"))
         self.truth = truth
         self.server = NatNetServer(version=version)
         self.base_id, self.tip_id = base_id, tip_id
