@@ -1,4 +1,5 @@
-"""``softfuse bench``: how long one fusion step takes, and how fast ``eval`` runs.
+"""``softfuse bench``: how long one fusion step and one controller step take, how fast ``eval``
+runs (open and closed loop).
 
 A benchmark, not a timed test: it measures on this machine and reports; nothing asserts on it.
 One fusion step is a predict plus an update with three measurements (accelerometer angle,
@@ -90,6 +91,22 @@ def bench_steps(n: int = 20000, rounds: int = 5) -> dict[str, float]:
     return best
 
 
+def bench_controller(n: int = 20000, rounds: int = 5) -> float:
+    """Median time of one LQG step (gain interpolation, feedforward, integral, allocation):
+    the gains are precomputed, no Riccati equation is solved in the loop."""
+    from services.lqg.control import Controller
+
+    controller = Controller(NOMINAL, 100.0)
+    states = [(0.3 + 1e-3 * ((k * 7919) % 13 - 6), 0.01 * ((k * 104729) % 7 - 3))
+              for k in range(64)]
+
+    def one(k: int) -> None:
+        q, w = states[k % 64]
+        controller.step(q, w, 0.3, 0.05)
+
+    return min(_median_us(one, max(n // rounds, 200)) for _ in range(rounds))
+
+
 def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",)) -> float:
     from orchestration.evaluation import evaluate
 
@@ -101,18 +118,24 @@ def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",)) ->
 
 def run_bench(as_json: bool) -> int:
     steps = bench_steps()
+    control_us = bench_controller()
     speed = bench_eval()
     speed_all = bench_eval(estimators=("rekf", "ekf", "ukf", "kf"))
+    speed_closed = bench_eval("lqg_slow")
     if as_json:
         print(json.dumps({"fusion_step_us": {k: round(v, 2) for k, v in steps.items()},
+                          "controller_step_us": round(control_us, 2),
                           "eval_speed_x_realtime": round(speed, 1),
-                          "eval_speed_x_realtime_all_estimators": round(speed_all, 1)}))
+                          "eval_speed_x_realtime_all_estimators": round(speed_all, 1),
+                          "eval_speed_x_realtime_closed_loop": round(speed_closed, 1)}))
         return 0
     print("one fusion step (predict + update with 3 measurements), median:")
     for name, us in steps.items():
         print(f"  {name:13s} {us:7.2f} us")
     ratio = steps["filterpy_ekf"] / steps["rekf"]
     print(f"  rekf is {ratio:.1f}x faster than filterpy's EKF on the same model")
+    print(f"one LQG controller step, median: {control_us:.2f} us (no Riccati solve in the loop)")
     print(f"eval of a 60 s scenario: {speed:.0f}x real time (rekf), "
-          f"{speed_all:.0f}x with all four estimators")
+          f"{speed_all:.0f}x with all four estimators, {speed_closed:.0f}x closed loop "
+          "(lqg_slow)")
     return 0

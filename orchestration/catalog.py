@@ -13,11 +13,11 @@ SERVICES: dict[str, str] = {
     "wire": "services.wire.service",
     "valves": "services.valves.service",
     "mocap": "services.mocap.service",
-    "openloop": "services.openloop.service",
+    "lqg": "services.lqg.service",
 }
 
 #: services of DESIGN.md that later issues build; named so the error can say so
-PLANNED = ("lqg", "log")
+PLANNED = ("log",)
 
 
 class UnknownService(LookupError):

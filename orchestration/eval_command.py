@@ -23,6 +23,7 @@ def _one(job: tuple[Scenario, list[str]]) -> dict:
     out = result.as_json()
     out["max_error_deg"] = result.max_error_deg
     out["wire_rejected_after_s"] = result.wire_rejected_after_s
+    out.setdefault("tracking_rmse_deg", None)
     return out
 
 
@@ -111,13 +112,8 @@ def run_eval(
             print(f"softfuse eval: no scenario {name!r} (known: {known}, all, sweep)",
                   file=sys.stderr)
             return 2
-    skipped = []
-    runnable = []
-    for name in selected:
-        if scenarios[name].input != "pressure":
-            skipped.append({"name": name, "reason": "closed loop: waits for the control issue"})
-        else:
-            runnable.append(name)
+    skipped: list[dict] = []
+    runnable = selected
     rows: list[dict] = []
     jobs = jobs or min(len(runnable), os.cpu_count() or 1) or 1
     show = len(runnable) > 1 and sys.stderr.isatty()
@@ -139,7 +135,9 @@ def run_eval(
         sweep_png(sweep_rows, sweep_selected, estimators[0], png)
     if as_json:
         out = {"scenarios": [{k: r[k] for k in ("name", "rmse_deg", "rmse_mocap_deg",
-                                                  "diverged")} for r in rows]}
+                                                  "diverged", "tracking_rmse_deg")
+                              if k != "tracking_rmse_deg" or r[k] is not None}
+                             for r in rows]}
         if skipped:
             out["skipped"] = skipped
         print(json.dumps(out))
@@ -147,6 +145,13 @@ def run_eval(
     print(_table(rows, estimators, "rmse_deg", "RMSE against truth [deg]"))
     print()
     print(_table(rows, estimators, "rmse_mocap_deg", "RMSE against simulated mocap [deg]"))
+    tracked = [r for r in rows if r["tracking_rmse_deg"] is not None]
+    if tracked:
+        print()
+        print(f"Closed-loop tracking RMSE, true q against q_ref [deg] (LQG on {estimators[0]})")
+        for r in tracked:
+            print(f"{r['name']:{max(len(t['name']) for t in tracked)}s} "
+                  f"{r['tracking_rmse_deg']:7.3f}")
     for r in rows:
         if r["wire_rejected_after_s"] is not None:
             print(f"{r['name']}: stuck wire rejected {r['wire_rejected_after_s']:.2f} s "

@@ -12,20 +12,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model.parameters import NOMINAL, PSI_TO_PA
+from schemas import ReferenceMode
 from services.fusion.core import FusionCore, FusionSettings
 from services.imu.angles import ImuAngleTracker
+from services.lqg.control import Controller, LqgSettings
+from services.valves.safety import ValveSafety, ValveSafetyConfig
 from services.wire.angle import WireAngleTracker
 from sim.plant import Plant, PneumaticLag
 from sim.scenario import Scenario
 from sim.sensors import SensorSuite, TrueState
-from sim.waveforms import pressure_waveform_pa
+from sim.waveforms import ScenarioReference
 
 SENSOR_NAMES = ("accel", "gyro", "wire")
 DIVERGED_DEG = 10.0
-
-
-class ClosedLoopNotAvailable(RuntimeError):
-    """Closed-loop scenarios need the controller (the control issue)."""
 
 
 @dataclass
@@ -40,14 +39,19 @@ class ScenarioResult:
     wire_rejected_after_s: float | None = None
     #: estimator -> row -> mean NIS of its fused updates after settle_s (about 1 if consistent)
     mean_nis: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: closed loop: RMSE of the true q against q_ref over [settle_s, duration_s] (else None)
+    tracking_rmse_deg: float | None = None
 
     def as_json(self) -> dict:
-        return {
+        out = {
             "name": self.name,
             "rmse_deg": self.rmse_deg,
             "rmse_mocap_deg": self.rmse_mocap_deg,
             "diverged": self.diverged,
         }
+        if self.tracking_rmse_deg is not None:
+            out["tracking_rmse_deg"] = self.tracking_rmse_deg
+        return out
 
 
 def _rmse_deg(t: np.ndarray, values: np.ndarray, ref_t: np.ndarray, ref: np.ndarray,
@@ -66,13 +70,15 @@ def evaluate(
     estimators: list[str],
     settings: FusionSettings | None = None,
     keep_series: bool = False,
+    lqg: LqgSettings | None = None,
 ) -> ScenarioResult:
-    """Simulate ``scenario`` once and run every estimator on the same sensor streams."""
-    if scenario.input != "pressure":
-        raise ClosedLoopNotAvailable(
-            f"{scenario.name}: closed-loop (input = \"angle\") scenarios need the LQG "
-            "controller, which the control issue adds"
-        )
+    """Simulate ``scenario`` once and run every estimator on the same sensor streams.
+
+    Open loop (input = "pressure"), the plant follows the scenario's pressure waveform. Closed
+    loop (input = "angle"), the LQG controller (services.lqg) closes the loop on the first
+    estimator's estimate at control_rate_hz, through the valves' safety logic; the other
+    estimators run alongside on the same sensor streams.
+    """
     settings = settings or FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
     truth = scenario.truth
     joint_true = NOMINAL.scaled(
@@ -84,7 +90,15 @@ def evaluate(
     imu_angles = ImuAngleTracker()
     wire_angle = WireAngleTracker(scenario.wire.radial_distance_m)
     core = FusionCore(settings=settings, joint=NOMINAL, estimator_names=estimators)
-    amplitude_pa = min(scenario.amplitude_psi, scenario.p_max_psi) * PSI_TO_PA
+    reference = ScenarioReference(scenario)
+    closed_loop = reference.mode == ReferenceMode.ANGLE
+    controller = Controller(NOMINAL, scenario.control_rate_hz, lqg) if closed_loop else None
+    valves = ValveSafety(ValveSafetyConfig(p_max_pa=scenario.p_max_psi * PSI_TO_PA))
+    held_command: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    latest: tuple[float, float] | None = None  # the controlled estimator's newest (q, q_dot)
+    tracking_sq: list[float] = []
+    ref_t: list[float] = []
+    ref_q: list[float] = []
 
     # every event, in time order: (true time, priority, kind, index)
     events: list[tuple[float, int, str, int]] = []
@@ -93,6 +107,10 @@ def evaluate(
     tick_period = 1.0 / scenario.fusion_rate_hz
     n_ticks = int(math.floor(scenario.duration_s / tick_period)) + 1
     events += [(m * tick_period, 9, "tick", m) for m in range(n_ticks)]
+    if closed_loop:
+        control_period = 1.0 / scenario.control_rate_hz
+        n_control = int(math.floor(scenario.duration_s / control_period)) + 1
+        events += [(m * control_period, 10, "control", m) for m in range(n_control)]
     events.sort()
 
     truth_t: list[float] = [0.0]
@@ -109,12 +127,11 @@ def evaluate(
     nis_n: dict[str, dict[str, int]] = {name: {} for name in estimators}
 
     def command(t_s: float) -> tuple[float, float, float]:
-        return (0.0, 0.0, pressure_waveform_pa(t_s, scenario.waveform, amplitude_pa,
-                                               scenario.frequency_hz, scenario.rest_s))
+        return reference.at(t_s)[3]
 
     def advance_to(t_s: float) -> None:
         if plant.t_s < t_s - 1e-12:
-            plant.advance(t_s - plant.t_s, command)
+            plant.advance(t_s - plant.t_s, held_command if closed_loop else command)
 
     for t_s, _, kind, k in events:
         if t_s > scenario.duration_s:
@@ -149,6 +166,18 @@ def evaluate(
             r = suite.pressure.read(k, state)
             if r is not None:
                 core.add_pressure(r.t_stamp_s, r.pressure_pa)
+        elif kind == "control":  # the lqg service on pi-high's clock, the valves on pi-low
+            _, q_ref, w_ref, _ = reference.at(t_s)
+            if reference.resting(t_s):
+                valves.command(t_s, (0.0, 0.0, 0.0), k + 1)
+            elif latest is not None:
+                p_cmd = controller.step(latest[0], latest[1], q_ref, w_ref)
+                valves.command(t_s, p_cmd, k + 1)
+            held_command = valves.tick(t_s)
+            ref_t.append(t_s)
+            ref_q.append(q_ref)
+            if t_s >= scenario.settle_s:
+                tracking_sq.append((plant.x[0] - q_ref) ** 2)
         elif kind == "mocap":
             r = suite.mocap.read(k, state)
             if r is not None:
@@ -160,6 +189,9 @@ def evaluate(
             if not results:
                 continue
             est_t.append(t_est)
+            primary = results.get(core.primary)
+            if primary is not None:
+                latest = (primary.x[0], primary.x[1])
             for name, res in results.items():
                 est_q[name].append(res.x[0])
                 if t_est >= scenario.settle_s:
@@ -193,7 +225,12 @@ def evaluate(
         if fault.sensor == "wire" and fault.kind == "stuck":
             after = [t for t in wire_rejections if t >= fault.from_s]
             wire_after = (after[0] - fault.from_s) if after else None
+    if closed_loop:
+        series["reference"] = (np.array(ref_t), np.array(ref_q))
+    tracking = (math.degrees(math.sqrt(sum(tracking_sq) / len(tracking_sq)))
+                if tracking_sq else None)
     return ScenarioResult(
+        tracking_rmse_deg=tracking,
         name=scenario.name,
         rmse_deg=rmse,
         rmse_mocap_deg=rmse_mocap,

@@ -28,7 +28,19 @@ import zenoh
 
 from orchestration.hosts import host_processes, host_spec, load_deployment
 from orchestration.supervisor import supervisor_for
-from schemas import Health, MocapAngle, SchemaError, SimTruth, StateEstimate, decode, keys
+from schemas import (
+    Health,
+    MocapAngle,
+    PressureCommand,
+    Reference,
+    ReferenceMode,
+    SchemaError,
+    SimTruth,
+    StateEstimate,
+    decode,
+    keys,
+)
+from services.fusion.core import FusionSettings
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
 from sim.scenario import scenario_named
@@ -53,6 +65,11 @@ class Observer:
         self.est_q: list[float] = []
         self.estimator = ""
         self.latency_ms: list[float] = []
+        self.beyond_lag_ms: list[float] = []
+        self.ref_t: list[float] = []
+        self.ref_q: list[float] = []
+        self.command_latency_ms: list[float] = []
+        self.last_source_ns = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -75,9 +92,23 @@ class Observer:
                 self.est_t.append(message.t_ns * 1e-9)
                 self.est_q.append(message.theta_rad)
                 self.estimator = message.estimator.value
-                if message.t_newest_sample_ns:
-                    # acquisition of the newest sample -> this estimate published (received)
-                    self.latency_ms.append((time.time_ns() - message.t_newest_sample_ns) * 1e-6)
+                if message.t_newest_sample_ns and message.t_published_ns:
+                    # stamped by the fusion service itself: acquisition of the newest sample ->
+                    # published, and published - (estimate time + lag) = its delay beyond the lag
+                    self.latency_ms.append(
+                        (message.t_published_ns - message.t_newest_sample_ns) * 1e-6)
+                    self.beyond_lag_ms.append((message.t_published_ns - message.t_ns) * 1e-6)
+            elif isinstance(message, Reference) and message.mode == ReferenceMode.ANGLE:
+                self.ref_t.append(message.t_ns * 1e-9)
+                self.ref_q.append(message.theta_ref_rad)
+            elif (isinstance(message, PressureCommand) and str(sample.key_expr).endswith(
+                    keys.SIM_REGULATORS) and message.t_source_ns != self.last_source_ns):
+                # the valve service's first DAC write of a new command (t_ns = when written):
+                # acquisition of the newest sample behind the command -> DAC written
+                self.last_source_ns = message.t_source_ns
+                if message.t_source_ns:
+                    self.command_latency_ms.append(
+                        (message.t_ns - message.t_source_ns) * 1e-6)
 
     def line(self, elapsed_s: float) -> str:
         with self.lock:
@@ -128,6 +159,20 @@ class Observer:
         err = eq[mask] - np.interp(et[mask], tt, tq)
         return math.degrees(math.sqrt(float(np.mean(err * err))))
 
+    def tracking_rmse_deg(self, skip_s: float, until_s: float) -> float | None:
+        """Closed loop: RMSE of sim/truth's q against control/reference over the window."""
+        start = self.start_s()
+        with self.lock:
+            rt, rq = np.array(self.ref_t), np.array(self.ref_q)
+            tt, tq = np.array(self.truth_t), np.array(self.truth_q)
+        if len(rt) == 0 or len(tt) < 2:
+            return None
+        mask = (rt >= start + skip_s) & (rt <= min(tt[-1], start + until_s)) & (rt >= tt[0])
+        if not mask.any():
+            return None
+        err = np.interp(rt[mask], tt, tq) - rq[mask]
+        return math.degrees(math.sqrt(float(np.mean(err * err))))
+
     def messages(self) -> dict[str, dict[str, int]]:
         """Per key: sent (publishers' Health), received and dropped (the monitor's)."""
         with self.lock:
@@ -155,7 +200,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, "sim", source)
     params = {name: dict(values) for name, values in spec.params.items()}
-    for name in ("plant", "imu", "wire", "mocap", "openloop"):
+    for name in ("plant", "imu", "wire", "mocap", "lqg"):
         params.setdefault(name, {})["scenario"] = scenario.name
         if scenarios_file:
             params[name]["scenarios_file"] = str(scenarios_file)
@@ -168,7 +213,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     # the experiment's t = 0: after every process is up and the sensors have calibrated on the
     # resting robot; the open-loop waveform (rest_s, then the pressure) counts from here
     start_epoch_s = time.time() + STARTUP_S
-    for name in ("openloop", "imu", "wire", "mocap"):
+    for name in ("lqg", "imu", "wire", "mocap"):
         params.setdefault(name, {})["start_epoch_s"] = start_epoch_s
     spec = msgspec.structs.replace(spec, params=params)
     supervisor = supervisor_for(host_processes(deployment, "sim", spec),
@@ -194,6 +239,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
         with open_session(settings) as session:
             sub = session.declare_subscriber(keys.all_keys(deployment.robot), observer.on_sample)
             try:
+                cpu_start, cpu_start_t = supervisor.cpu_seconds(), time.monotonic()
+                cpu_end, cpu_end_t = cpu_start, cpu_start_t
                 next_print = started + 2.0
                 while not supervisor.stop.wait(0.1):
                     supervisor.poll()
@@ -204,6 +251,10 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
                     # the experiment's clock is the plant's: it starts last, after the services
                     if observer.plant_time_s() >= duration_s or now - started > duration_s + 60:
                         break
+                    if observer.plant_time_s() < 1.0:  # CPU counts from the experiment's start
+                        cpu_start, cpu_start_t = supervisor.cpu_seconds(), now
+                    else:
+                        cpu_end, cpu_end_t = supervisor.cpu_seconds(), now
                 # services publish a last Health when they stop: stop them, then read it
                 supervisor.stop_all()
                 time.sleep(0.3)
@@ -216,9 +267,20 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     rmse = observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s)
     rmse_mocap = observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s,
                                    against="mocap")
-    lat = np.array(observer.latency_ms)
-    latency = ({"estimate_p50": round(float(np.percentile(lat, 50)), 3),
-                "estimate_p99": round(float(np.percentile(lat, 99)), 3)} if lat.size else {})
+    lag_ms = 1e3 * FusionSettings().lag_s if "lag_s" not in params["fusion"] else (
+        1e3 * float(params["fusion"]["lag_s"]))
+    latency: dict[str, float] = {}
+    for name, values, minus in (("estimate", observer.latency_ms, 0.0),
+                                ("estimate_beyond_lag", observer.beyond_lag_ms, lag_ms),
+                                ("command_to_dac", observer.command_latency_ms, 0.0)):
+        arr = np.array(values) - minus
+        if arr.size:
+            latency[f"{name}_p50"] = round(float(np.percentile(arr, 50)), 3)
+            latency[f"{name}_p99"] = round(float(np.percentile(arr, 99)), 3)
+    span = cpu_end_t - cpu_start_t
+    cpu = {name: round(100.0 * (cpu_end[name] - cpu_start[name]) / span, 1)
+           for name in cpu_end if name in cpu_start} if span > 1.0 else {}
+    tracking = observer.tracking_rmse_deg(scenario.settle_s, duration_s)
     if as_json:
         print(json.dumps({
             "scenario": scenario.name,
@@ -226,17 +288,28 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
             "rmse_deg": {observer.estimator or "none": rmse},
             "rmse_mocap_deg": {observer.estimator or "none": rmse_mocap},
             "latency_ms": latency,
+            "cpu_percent": cpu,
             "messages": table,
+            **({"tracking_rmse_deg": tracking} if tracking is not None else {}),
         }))
     else:
         if rmse is not None:
             against_mocap = f", against mocap {rmse_mocap:.3f} deg" if rmse_mocap else ""
             print(f"\n{scenario.name}: {observer.estimator} RMSE against truth {rmse:.3f} deg"
                   f"{against_mocap} over {len(observer.est_t)} estimates")
-        if latency:
-            print(f"acquisition -> estimate received, including the {0.03 * 1e3:.0f} ms "
-                  f"alignment lag: p50 {latency['estimate_p50']} ms, "
-                  f"p99 {latency['estimate_p99']} ms")
+        if tracking is not None:
+            print(f"{scenario.name}: tracking RMSE (true q against q_ref) {tracking:.3f} deg")
+        if "estimate_p50" in latency:
+            print(f"acquisition -> estimate published: p50 {latency['estimate_p50']} ms, "
+                  f"p99 {latency['estimate_p99']} ms; published beyond the {lag_ms:.0f} ms "
+                  f"alignment lag: p50 {latency['estimate_beyond_lag_p50']} ms, "
+                  f"p99 {latency['estimate_beyond_lag_p99']} ms")
+        if "command_to_dac_p50" in latency:
+            print(f"acquisition -> DAC written (everything included): p50 "
+                  f"{latency['command_to_dac_p50']} ms, p99 {latency['command_to_dac_p99']} ms")
+        if cpu:
+            print("CPU per process [% of one core]: " + ", ".join(
+                f"{name} {value}" for name, value in sorted(cpu.items())))
         print(f"\n{'key':44s} {'sent':>8s} {'received':>9s} {'dropped':>8s}")
         for key, row in sorted(table.items()):
             print(f"{key:44s} {row['sent']:8d} {row['received']:9d} {row['dropped']:8d}")

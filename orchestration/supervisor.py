@@ -8,6 +8,7 @@ and resets once the child has run for 10 s.
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import subprocess
 import threading
@@ -67,6 +68,21 @@ class Supervisor:
         self.router_endpoint = router_endpoint
         self.stop = threading.Event()
         self.router_up = False
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """User + system CPU time [s] each running child has used so far (Linux /proc)."""
+        out = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for child in self.children:
+            if child.process is None or child.process.poll() is not None:
+                continue
+            try:
+                with open(f"/proc/{child.process.pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            out[child.name] = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        return out
 
     def _start(self, child: Child) -> None:
         child.process = subprocess.Popen(child.argv)

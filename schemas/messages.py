@@ -219,6 +219,7 @@ class StateEstimate(Message, kw_only=True):
     covariance: Vec4  # P row-major: [rad^2, rad^2/s, rad^2/s, rad^2/s^2]
     t_newest_sample_ns: UInt  # [ns] acquisition time of the newest sample this estimate used
     sensors: list[SensorReport] = []  # per measurement row: innovation, variance, NIS, status
+    t_published_ns: UInt = 0  # [ns] when the fusion service published it (0: not stamped)
 
 
 class Reference(Message, kw_only=True):

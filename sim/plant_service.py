@@ -13,11 +13,12 @@ from typing import Literal
 
 import msgspec
 
-from model.parameters import NOMINAL, PSI_TO_PA
+from model.parameters import NOMINAL
 from schemas import PressureCommand, SimTruth, keys
 from services.runtime import Service, now_ns, run_service
+from services.runtime.config import ConfigError
 from sim.plant import Plant, PneumaticLag
-from sim.waveforms import pressure_waveform_pa
+from sim.waveforms import ScenarioReference
 
 
 class PlantService(Service):
@@ -39,9 +40,10 @@ class PlantService(Service):
         from sim.scenario import scenario_named
 
         scenario = scenario_named(params.scenario, params.scenarios_file or None)
-        if scenario.input != "pressure":
-            raise ValueError(f"scenario {scenario.name!r} is closed loop: the controller that "
-                             "drives it is not built yet (the control issue)")
+        if scenario.input != "pressure" and params.setpoints == "waveform":
+            raise ConfigError(params.scenarios_file or "scenarios", "setpoints",
+                              f"scenario {scenario.name!r} is closed loop: expected "
+                              "setpoints = \"valves\" (the lqg service drives the valves)")
         self.scenario = scenario
         t = scenario.truth
         joint = NOMINAL.scaled(stiffness=t.stiffness_scale, damping=t.damping_scale,
@@ -59,19 +61,18 @@ class PlantService(Service):
             self.dac_setpoints = message.pressure_pa
 
     def run(self) -> None:
-        s = self.scenario
-        amplitude_pa = min(s.amplitude_psi, s.p_max_psi) * PSI_TO_PA
         start = time.monotonic()
+        waveform = ScenarioReference(self.scenario).at
 
-        def waveform(t_s: float) -> tuple[float, float, float]:
-            return (0.0, 0.0, pressure_waveform_pa(t_s, s.waveform, amplitude_pa,
-                                                   s.frequency_hz, s.rest_s))
 
         def from_valves(_t_s: float) -> tuple[float, float, float]:
             with self.lock:
                 return self.dac_setpoints
 
-        command = from_valves if self.params.setpoints == "valves" else waveform
+        def from_waveform(t_s: float) -> tuple[float, float, float]:
+            return waveform(t_s)[3]
+
+        command = from_valves if self.params.setpoints == "valves" else from_waveform
 
         for _ in self.node.every(self.params.rate_hz):
             t_s = time.monotonic() - start

@@ -1,13 +1,22 @@
-"""Open-loop pressure waveforms of the benchmark scenarios (../shared/bench/scenarios.toml).
+"""The benchmark scenarios' waveforms (../shared/bench/scenarios.toml), with tau = t - rest_s.
 
-With tau = t - rest_s (and p = 0 while tau < 0):
+Open loop (input = "pressure"), the bending chamber's set point, p = 0 while tau < 0:
 square: p = amplitude for the first half of each period, 0 for the second half;
 sine:   p = amplitude/2 * (1 - cos(2 pi f tau)), from 0 to amplitude.
+
+Closed loop (input = "angle"), the reference angle, q_ref = 0 while tau < 0:
+sine:   q_ref = center - half_range * cos(2 pi f tau);
+square: q_ref = center - half_range for the first half of each period, center + half_range
+        for the second (the scenario file defines only the sine; this follows its phase).
 """
 
 from __future__ import annotations
 
 import math
+
+from model.parameters import PSI_TO_PA
+from schemas import ReferenceMode
+from sim.scenario import Scenario
 
 WAVEFORMS = ("square", "sine")
 
@@ -24,3 +33,46 @@ def pressure_waveform_pa(
     if waveform == "sine":
         return 0.5 * amplitude_pa * (1.0 - math.cos(2.0 * math.pi * frequency_hz * tau))
     raise ValueError(f"waveform must be one of {WAVEFORMS}, got {waveform!r}")
+
+
+def angle_waveform_rad(
+    t_s: float, waveform: str, center_rad: float, half_range_rad: float, frequency_hz: float,
+    rest_s: float,
+) -> tuple[float, float]:
+    """The reference (q_ref [rad], q_dot_ref [rad/s]) at time t_s."""
+    tau = t_s - rest_s
+    if tau < 0.0:
+        return 0.0, 0.0
+    if waveform == "square":
+        low = (tau * frequency_hz) % 1.0 < 0.5
+        return (center_rad - half_range_rad if low else center_rad + half_range_rad), 0.0
+    if waveform == "sine":
+        w = 2.0 * math.pi * frequency_hz
+        return (center_rad - half_range_rad * math.cos(w * tau),
+                half_range_rad * w * math.sin(w * tau))
+    raise ValueError(f"waveform must be one of {WAVEFORMS}, got {waveform!r}")
+
+
+class ScenarioReference:
+    """``at(t_s)`` gives (mode, theta_ref_rad, omega_ref_rps, pressure_ref_pa) of a scenario,
+    t_s counted from the experiment's start."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.mode = ReferenceMode(scenario.input)
+        self.amplitude_pa = min(scenario.amplitude_psi, scenario.p_max_psi) * PSI_TO_PA
+
+    def resting(self, t_s: float) -> bool:
+        """Before rest_s: no pressure at all (the sensors calibrate on the resting robot), so a
+        closed loop commands zero rather than regulate q to 0."""
+        return t_s < self.scenario.rest_s
+
+    def at(self, t_s: float) -> tuple[ReferenceMode, float, float, tuple[float, float, float]]:
+        s = self.scenario
+        if self.mode == ReferenceMode.PRESSURE:
+            p3 = pressure_waveform_pa(t_s, s.waveform, self.amplitude_pa, s.frequency_hz,
+                                      s.rest_s)
+            return self.mode, 0.0, 0.0, (0.0, 0.0, p3)
+        theta, omega = angle_waveform_rad(t_s, s.waveform, s.center_rad, s.half_range_rad,
+                                          s.frequency_hz, s.rest_s)
+        return self.mode, theta, omega, (0.0, 0.0, 0.0)

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from orchestration.bench_command import bench_steps
-from orchestration.evaluation import ClosedLoopNotAvailable, evaluate
+from orchestration.evaluation import evaluate
 from sim.scenario import default_scenarios_path, load_scenarios
 
 
@@ -49,11 +49,6 @@ def test_fusion_beats_every_single_sensor(other_seed_file):
         assert result.rmse_deg["rekf"] < result.rmse_deg["kf"]  # the model helps
 
 
-def test_closed_loop_scenarios_say_they_wait_for_the_controller():
-    with pytest.raises(ClosedLoopNotAvailable, match="control issue"):
-        evaluate(load_scenarios()["lqg_slow"], ["rekf"])
-
-
 def test_eval_command_json(short_file):
     out = subprocess.run(
         [sys.executable, "-m", "orchestration.cli", "eval", "sine25", "lqg_slow", "--scenarios",
@@ -61,12 +56,14 @@ def test_eval_command_json(short_file):
         capture_output=True, text=True, timeout=120, check=True,
     )
     data = json.loads(out.stdout)
-    (row,) = data["scenarios"]
+    row, closed = data["scenarios"]
     assert row["name"] == "sine25"
     assert set(row["rmse_deg"]) == {"rekf", "kf", "accel", "gyro", "wire"}
     assert set(row["rmse_mocap_deg"]) == set(row["rmse_deg"])
     assert row["diverged"] == []
-    assert data["skipped"][0]["name"] == "lqg_slow"
+    assert "tracking_rmse_deg" not in row  # open loop tracks nothing
+    assert closed["name"] == "lqg_slow"
+    assert 0.0 < closed["tracking_rmse_deg"] < 1.0
 
 
 def test_eval_command_rejects_unknown_names(short_file):

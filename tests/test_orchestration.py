@@ -10,7 +10,13 @@ import pytest
 
 from orchestration.catalog import SERVICES
 from orchestration.cli import main as cli_main
-from orchestration.hosts import host_spec, load_deployment, router_command, service_command
+from orchestration.hosts import (
+    default_hosts_text,
+    host_spec,
+    load_deployment,
+    router_command,
+    service_command,
+)
 from orchestration.supervisor import CONFIG_ERROR_EXIT, Child, Supervisor
 from orchestration.units import units
 from services.runtime.config import ConfigError
@@ -26,11 +32,18 @@ def test_packaged_hosts_file_describes_the_four_hosts_and_sim():
         assert deployment.hosts[name].zenoh.connect == ["tcp/pi-high.local:7447"]
 
 
-def test_unbuilt_services_are_named_clearly():
-    deployment, source = load_deployment()
+def test_unbuilt_services_are_named_clearly(tmp_path):
+    path = tmp_path / "hosts.toml"
+    path.write_text(default_hosts_text().replace('services = ["monitor"]',
+                                                 'services = ["monitor", "log"]'))
+    deployment, source = load_deployment(str(path))
     with pytest.raises(ConfigError, match="not built yet") as info:
-        host_spec(deployment, "pi-high", source)
-    assert info.value.field == "hosts.pi-high.services"
+        host_spec(deployment, "laptop", source)
+    assert info.value.field == "hosts.laptop.services"
+    # every host of the shipped file runs only services that exist
+    deployment, source = load_deployment()
+    for host in deployment.hosts:
+        host_spec(deployment, host, source)
 
 
 def test_unknown_host(tmp_path):
@@ -122,13 +135,13 @@ def test_help_describes_what_exists():
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("run", "lqg"), "not built yet"),
+        (("run", "log"), "not built yet"),
+        (("run", "lqg", "--set", "horizon=3"), "params.horizon"),
         (("run", "teleport"), "no service named 'teleport'"),
         (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),
         (("run", "fusion", "--set", "estimator=pf"), "expected one of 'ekf', 'kf', 'rekf'"),
         (("run", "plant", "--set", "scenario=nosuch", "--connect", "tcp/127.0.0.1:1",
           "--mode", "peer"), "no scenario 'nosuch'"),
-        (("up", "pi-high"), "not built yet"),
         (("units", "nowhere"), "no such host"),
     ],
 )

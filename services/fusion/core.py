@@ -74,7 +74,7 @@ class FusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
 
     estimator: Literal["rekf", "ekf", "ukf", "kf"] = "rekf"
     fusion_rate_hz: float = 100.0
-    lag_s: float = 0.03  # estimate at now - lag, so that every channel brackets t
+    lag_s: float = 0.015  # estimate at now - lag: one sample period (10 ms) + transport
     max_substep_s: float = 0.01
     tuning: FilterTuning = msgspec.field(default_factory=FilterTuning)
     rekf: RekfTuning = msgspec.field(default_factory=RekfTuning)

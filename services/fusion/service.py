@@ -90,6 +90,7 @@ class FusionService(Service):
                                  nis=r.nis)
                     for r in result.rows.values()
                 ],
+                t_published_ns=time.time_ns(),
             ))
             if time.monotonic() >= next_report and self.mocap_n:
                 rms = math.degrees(math.sqrt(self.mocap_sq_err / self.mocap_n))

@@ -1,15 +1,17 @@
 """The valve service (pi-low): safety-checked regulator set points out, monitor pressures in.
 
-Subscribes valves/command and valves/estop; every 1 / rate_hz it advances the safety logic
-(services.valves.safety: clamp, slew limit, watchdog, estop), writes the result to the MCP4728
-that drives the ITV1030s, reads the regulators' monitor outputs on the ADS1263 and publishes
-valves/measured; valves/status goes out on every change of state and at 1 Hz. It vents on
-SIGTERM and on any internal error. ``dac_bus``/``adc_bus`` = "emulated" use the simulated chips.
+Subscribes valves/command and valves/estop; on every valid command (at once, for the latency)
+and every 1 / rate_hz it advances the safety logic (services.valves.safety: clamp, slew limit,
+watchdog, estop) and writes the result to the MCP4728 that drives the ITV1030s; every period it
+reads the regulators' monitor outputs on the ADS1263 and publishes valves/measured;
+valves/status goes out on every change of state and at 1 Hz. It vents on SIGTERM and on any
+internal error. ``dac_bus``/``adc_bus`` = "emulated" use the simulated chips.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import msgspec
@@ -75,18 +77,38 @@ class ValveService(Service):
                            if params.dac_bus == "emulated" else None)
         self.status = node.publisher(keys.VALVES_STATUS, ValveStatus)
         self.t_written_ns = 0
+        # the safety logic and the DAC are shared by the command callback (which writes a new
+        # command at once: no waiting for the next loop period) and the loop (watchdog, slew)
+        self.lock = threading.Lock()
+        self.running = False
         node.subscribe(keys.VALVES_COMMAND, self._on_message)
         node.subscribe(keys.VALVES_ESTOP, self._on_message)
 
     def _on_message(self, _key: str, m: Message) -> None:
         if isinstance(m, PressureCommand):
-            self.safety.command(time.monotonic(), m.pressure_pa, m.t_ns, m.t_source_ns)
+            with self.lock:
+                now = time.monotonic()
+                if self.safety.command(now, m.pressure_pa, m.t_ns, m.t_source_ns) and (
+                        self.running):
+                    self._tick_and_write(now)
         elif isinstance(m, EStop):
-            if m.action == EStopAction.ENGAGE:
-                self.safety.estop(f"estop by {m.operator}: {m.reason}".rstrip(": "))
-            else:
-                self.safety.rearm(f"re-armed by {m.operator}")
+            with self.lock:
+                if m.action == EStopAction.ENGAGE:
+                    self.safety.estop(f"estop by {m.operator}: {m.reason}".rstrip(": "))
+                else:
+                    self.safety.rearm(f"re-armed by {m.operator}")
+                if self.running:  # an estop reaches the DAC now, not at the next period
+                    self._tick_and_write(time.monotonic())
             self._publish_status()
+
+    def _tick_and_write(self, now: float) -> None:
+        """Advance the safety logic to ``now`` and write its output (the lock held)."""
+        try:
+            self._write(self.safety.tick(now))
+        except DeviceError as exc:
+            self.safety.fault(str(exc))
+            self.node.stats.record_error(str(exc))
+            self._write((0.0, 0.0, 0.0))  # may fail again: then it raises and we stop
 
     def _write(self, output_pa: tuple[float, float, float]) -> None:
         for channel, p in zip(self.params.dac_channels, output_pa, strict=True):
@@ -119,21 +141,19 @@ class ValveService(Service):
         return (p[0], p[1], p[2])
 
     def run(self) -> None:
-        self.dac.probe()
-        self._write((0.0, 0.0, 0.0))
-        self.adc.configure(data_rate_sps=2400.0)
+        with self.lock:
+            self.dac.probe()
+            self._write((0.0, 0.0, 0.0))
+            self.adc.configure(data_rate_sps=2400.0)
+            self.running = True
         last_state = None
         next_status = time.monotonic()
         try:
             for _ in self.node.every(self.params.rate_hz):
                 now = time.monotonic()
-                try:
-                    self._write(self.safety.tick(now))
-                except DeviceError as exc:
-                    self.safety.fault(str(exc))
-                    self.node.stats.record_error(str(exc))
-                    self._write((0.0, 0.0, 0.0))  # may fail again: then it raises and we stop
-                measured = self._read_monitors()
+                with self.lock:
+                    self._tick_and_write(now)
+                measured = self._read_monitors()  # another bus: no need to hold the lock
                 if measured is not None:
                     self.measured.put(PressureMeasured(t_ns=now_ns() + self.offset_ns,
                                                        pressure_pa=measured))
@@ -145,11 +165,13 @@ class ValveService(Service):
             self.safety.fault(repr(exc))
             raise
         finally:
-            self.safety.shutdown()
-            try:
-                self._write((0.0, 0.0, 0.0))
-            finally:
-                self._publish_status()
+            with self.lock:
+                self.running = False
+                self.safety.shutdown()
+                try:
+                    self._write((0.0, 0.0, 0.0))
+                finally:
+                    self._publish_status()
             log.info("vented")
 
 

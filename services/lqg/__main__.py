@@ -1,0 +1,3 @@
+from services.lqg.service import main
+
+raise SystemExit(main())

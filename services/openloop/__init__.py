@@ -1,1 +1,0 @@
-"""openloop: the scenario's pressure waveform as valves/command (the thesis's open-loop tests)."""

@@ -1,3 +1,0 @@
-from services.openloop.service import main
-
-raise SystemExit(main())

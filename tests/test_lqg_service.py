@@ -1,0 +1,118 @@
+"""The lqg service as a process over a real router: reference out, commands on fresh estimates,
+silence (so the valves vent) on stale or uncertain estimates, and it says so in Health."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+from test_integration_processes import _spawn, _stop
+
+from conftest import wait_until
+from model.parameters import PSI_TO_PA
+from orchestration.supervisor import wait_for_tcp
+from schemas import (
+    EstimatorName,
+    Health,
+    PressureCommand,
+    Reference,
+    ReferenceMode,
+    StateEstimate,
+    decode,
+    encode,
+    keys,
+)
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
+
+ROBOT = "lqgtest"
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.commands: list[tuple[float, PressureCommand]] = []
+        self.references: list[Reference] = []
+        self.health: Health | None = None
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        with self.lock:
+            if isinstance(m, PressureCommand):
+                self.commands.append((time.monotonic(), m))
+            elif isinstance(m, Reference):
+                self.references.append(m)
+            elif isinstance(m, Health) and m.service == "lqg":
+                self.health = m
+
+
+def _estimate(theta: float, variance: float, newest_ns: int) -> bytes:
+    return encode(StateEstimate(t_ns=newest_ns, estimator=EstimatorName.REKF, theta_rad=theta,
+                                omega_rps=0.0, covariance=(variance, 0.0, 0.0, 1e-4),
+                                t_newest_sample_ns=newest_ns))
+
+
+def test_lqg_commands_on_fresh_estimates_and_holds_on_stale_or_uncertain(endpoint):
+    router = _spawn("router", "--listen", endpoint)
+    procs = [router]
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        # the experiment started 10 s ago: past rest_s, the angle reference is running
+        lqg = _spawn("run", "lqg", "--robot", ROBOT, "--mode", "client", "--connect", endpoint,
+                     "--set", "scenario=\"lqg_slow\"",
+                     "--set", f"start_epoch_s={time.time() - 10.0}")
+        procs.append(lqg)
+        got = Collector()
+        with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
+            sub = session.declare_subscriber(keys.full_key(ROBOT, "**"), got.on_sample)
+            est = session.declare_publisher(keys.full_key(ROBOT, keys.STATE_ESTIMATE))
+            assert wait_until(lambda: len(got.references) > 10, 15.0)
+            with got.lock:
+                ref = got.references[-1]
+            assert ref.mode == ReferenceMode.ANGLE and 0.05 <= ref.theta_ref_rad <= 0.55
+            # nothing to control on yet: no commands
+            assert not got.commands
+            # fresh, certain estimates well below the reference: p3 inflates, p1 = p2 = 0
+            sources = []
+            for _ in range(50):
+                newest = time.time_ns()
+                sources.append(newest)
+                est.put(_estimate(0.0, 1e-6, newest))
+                time.sleep(0.01)
+            assert wait_until(lambda: len(got.commands) >= 40, 2.0)
+            with got.lock:
+                commands = [c for _, c in got.commands]
+            for c in commands:
+                assert c.pressure_pa[0] == c.pressure_pa[1] == 0.0
+                assert 0.0 < c.pressure_pa[2] <= 35.0 * PSI_TO_PA
+                assert c.t_source_ns in sources  # the newest sample behind each command
+            # the estimates stop: the commands stop within stale_s (0.2 s) + a period
+            stopped_at = time.monotonic()
+            time.sleep(0.6)
+            with got.lock:
+                last_command_at = got.commands[-1][0]
+                n_after = len(got.commands)
+            assert last_command_at - stopped_at <= 0.25
+            time.sleep(0.3)
+            assert len(got.commands) == n_after  # and stay stopped
+            assert wait_until(lambda: got.health is not None
+                              and "estimate stale" in got.health.last_error, 3.0)
+            # fresh but uncertain (sigma 0.1 rad > 0.05): still no commands
+            for _ in range(30):
+                est.put(_estimate(0.0, 0.01, time.time_ns()))
+                time.sleep(0.01)
+            assert len(got.commands) == n_after
+            assert wait_until(lambda: "estimate uncertain" in got.health.last_error, 3.0)
+            # certain again: commanding resumes
+            for _ in range(30):
+                est.put(_estimate(0.0, 1e-6, time.time_ns()))
+                time.sleep(0.01)
+            assert wait_until(lambda: len(got.commands) > n_after + 10, 2.0)
+            sub.undeclare()
+        assert _stop(lqg) < 2.0
+        assert lqg.returncode == 0
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                _stop(p)
