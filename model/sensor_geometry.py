@@ -60,6 +60,14 @@ class Mount:
 
 
 THESIS_MOUNT = Mount()
+STANDARD_GRAVITY_MPS2 = 9.80665
+
+
+def accel_excess_mps2(norm_base_mps2: float, norm_tip_mps2: float) -> float:
+    """How far either IMU's |a| is from g [m/s^2]: 0 when both feel gravity alone, large when
+    one is accelerating (its accelerometer angle is then off)."""
+    return max(abs(norm_base_mps2 - STANDARD_GRAVITY_MPS2),
+               abs(norm_tip_mps2 - STANDARD_GRAVITY_MPS2))
 
 
 def wrap_rad(angle: float) -> float:

@@ -22,8 +22,9 @@ softfuse: bending estimation (REKF over IMUs and draw-wire sensors) and LQG cont
 pneumatic soft robot joint, as Zenoh microservices.
 
 Built so far: the message contract, the service runtime, the PCC model and its estimators
-(REKF, EKF, UKF, kinematic KF), the imu, wire, valves, fusion and monitor services over real
-or emulated chips, the simulated robot, and the tools below. Not built yet: {}.""".format(
+(REKF, EKF, UKF, kinematic KF, gyro-driven kinematic), the imu, wire, valves, fusion, lqg and
+monitor services over real or emulated chips, the simulated robot, and the tools below.
+Not built yet: {}.""".format(
     ", ".join(PLANNED)
 )
 
@@ -90,6 +91,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
 
     sub.add_parser("router", help="run a standalone Zenoh router (`softfuse router --help`)")
+
+    p = sub.add_parser("import", help="make a softfuse recording (MCAP) from other formats")
+    fmt = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
+    q = fmt.add_parser("csv", help="the recorded-sensor CSV layout of ../shared/data/README.md")
+    q.add_argument("folder", metavar="DIR", help="holds imu_<mount>.csv and truth.csv")
+    q.add_argument("-o", "--output", metavar="FILE.mcap", required=True)
+    q.add_argument("--mount", metavar="NAME", help="which imu_<NAME>.csv (default: the only one)")
+    q.add_argument("--rig", metavar="FILE", help="rig file: the IMUs' mounting for imu/angles")
+    q.add_argument("--robot", default="trunk", help="robot name in the keys (default trunk)")
+
+    p = sub.add_parser("replay", help="re-run the fusion on a recording (--fast)")
+    p.add_argument("recording", metavar="FILE.mcap")
+    p.add_argument("--fast", action="store_true",
+                   help="offline, as fast as possible, reporting RMSE against mocap/angle")
+    p.add_argument("--estimator", action="append", metavar="NAME",
+                   help="estimator to run (repeatable; default: the rig's)")
+    p.add_argument("--rig", metavar="FILE",
+                   help="rig file: mounting and fusion settings (e.g. orchestration/rigs/"
+                        "imu_hinge.toml, or what softfuse calibrate wrote)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+    p = sub.add_parser("calibrate", help="identify each IMU's hinge axis from a recording")
+    p.add_argument("recording", metavar="FILE.mcap")
+    p.add_argument("-o", "--output", metavar="RIG.toml", required=True)
+    p.add_argument("--rig", metavar="FILE", help="the prior rig file (default: the defaults)")
 
     p = sub.add_parser("units", help="write systemd unit files for one host's services")
     p.add_argument("host", metavar="HOST")
@@ -170,6 +196,18 @@ def main(argv: list[str] | None = None) -> int:
             return _up(args.host, args.hosts)
         if args.command == "units":
             return _units(args.host, args.hosts, args.output)
+        if args.command == "import":
+            from orchestration.recording_commands import run_import_csv
+
+            return run_import_csv(args.folder, args.output, args.mount, args.rig, args.robot)
+        if args.command == "replay":
+            from orchestration.recording_commands import run_replay
+
+            return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json)
+        if args.command == "calibrate":
+            from orchestration.recording_commands import run_calibrate
+
+            return run_calibrate(args.recording, args.output, args.rig)
     except ConfigError as exc:
         print(f"softfuse {args.command}: configuration error: {exc}", file=sys.stderr)
         return 2

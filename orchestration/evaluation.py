@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model.parameters import NOMINAL, PSI_TO_PA
+from model.sensor_geometry import accel_excess_mps2
 from schemas import ReferenceMode
 from services.fusion.core import FusionCore, FusionSettings
 from services.imu.angles import ImuAngleTracker
@@ -148,7 +149,8 @@ def evaluate(
                 continue
             a = imu_angles.update(r.t_stamp_s, r.accel_base_mps2, r.gyro_base_rps,
                                   r.accel_tip_mps2, r.gyro_tip_rps)
-            core.add_imu(r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps)
+            core.add_imu(r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps,
+                         accel_excess_mps2(a.accel_norm_base_mps2, a.accel_norm_tip_mps2))
             for name, value in (("accel", a.theta_accel_rad), ("gyro", a.theta_gyro_rad)):
                 sensor_t[name].append(r.t_stamp_s)
                 sensor_true_t[name].append(t_s)

@@ -227,3 +227,64 @@ def test_stable_at_the_thesis_open_loop_cycle(cls):
     eig = np.linalg.eigvals(np.array(est.P))
     assert (eig > 0).all() and eig.max() < 1.0  # bounded, not growing
     assert est.P[0][0] < 1e-3
+
+
+# ---- the gyro-driven kinematic estimator -------------------------------------------------------
+
+def _kinematic_run(bias_rps: float, seconds: float = 60.0, spike_at: int | None = None):
+    from services.fusion.estimators import GyroDrivenKF
+
+    rng = random.Random(3)
+    est = GyroDrivenKF()
+    est.start(0.0, 0.0)
+    dt = 0.01
+    errors, statuses = [], []
+    for k in range(int(seconds / dt)):
+        t = (k + 1) * dt
+        theta, rate = 0.5 * math.sin(t), 0.5 * math.cos(t)
+        gyro = Row("gyro_rate", rate + bias_rps + rng.gauss(0.0, 0.003), RATE, 0.003**2)
+        accel_z = theta + rng.gauss(0.0, 0.02) + (1.0 if k == spike_at else 0.0)
+        accel = Row("accel", accel_z, ANGLE, 0.02**2, 10.828)
+        est.predict((0.0, 0.0, 0.0), dt, [accel, gyro])
+        results = est.update([accel, gyro])
+        statuses.append({r.name: r.status for r in results})
+        x, _ = est.output()
+        errors.append((x[0] - theta, x[1] - rate))
+    return est, errors, statuses
+
+
+def test_kinematic_estimator_learns_the_gyro_bias_and_tracks_the_angle():
+    est, errors, _ = _kinematic_run(bias_rps=0.02)
+    assert est.x[1] == pytest.approx(0.02, abs=2e-3)  # the bias state
+    late = errors[len(errors) // 2:]
+    assert math.sqrt(sum(e[0] ** 2 for e in late) / len(late)) < 0.01  # rad
+    assert math.sqrt(sum(e[1] ** 2 for e in late) / len(late)) < 0.01  # rad/s: omega - b
+    p = est.output()[1]
+    assert p[0][1] == p[1][0] and p[0][0] > 0 and p[1][1] > 0
+
+
+def test_kinematic_estimator_gates_an_accelerometer_spike():
+    _, _, statuses = _kinematic_run(bias_rps=0.0, seconds=10.0, spike_at=500)
+    assert statuses[500]["accel"] == "rejected"
+    assert statuses[499]["accel"] == "fused"
+    assert statuses[500]["gyro_rate"] == "fused"  # the input, always used
+
+
+def test_accelerometer_weight_falls_when_an_imu_accelerates():
+    import msgspec
+
+    from services.fusion.core import FusionCore, FusionSettings
+
+    settings = FusionSettings(estimator="kinematic")
+    sensors = dict(settings.sensors)
+    sensors["accel"] = msgspec.structs.replace(sensors["accel"], std_per_excess_rad_per_mps2=0.1)
+    core = FusionCore(settings=msgspec.structs.replace(settings, sensors=sensors))
+    core.add_imu(0.00, 0.1, 0.1, 0.0, 0.0)
+    core.add_imu(0.01, 0.1, 0.1, 0.0, 0.0)
+    core.add_imu(0.02, 0.1, 0.1, 0.0, 3.0)  # |a| 3 m/s^2 away from g
+    core.add_imu(0.03, 0.1, 0.1, 0.0, 3.0)
+    calm = {r.name: r.r_var for r in core.rows_at(0.005)[0]}
+    shaken = {r.name: r.r_var for r in core.rows_at(0.025)[0]}
+    assert calm["accel"] == pytest.approx(0.02**2)
+    assert shaken["accel"] == pytest.approx(0.02**2 + 0.3**2)
+    assert shaken["gyro_rate"] == calm["gyro_rate"]

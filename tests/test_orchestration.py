@@ -139,7 +139,7 @@ def test_help_describes_what_exists():
         (("run", "lqg", "--set", "horizon=3"), "params.horizon"),
         (("run", "teleport"), "no service named 'teleport'"),
         (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),
-        (("run", "fusion", "--set", "estimator=pf"), "expected one of 'ekf', 'kf', 'rekf'"),
+        (("run", "fusion", "--set", "estimator=pf"), "expected one of 'ekf', 'kf', 'kinematic', 'rekf'"),
         (("run", "plant", "--set", "scenario=nosuch", "--connect", "tcp/127.0.0.1:1",
           "--mode", "peer"), "no scenario 'nosuch'"),
         (("units", "nowhere"), "no such host"),

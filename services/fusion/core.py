@@ -22,6 +22,7 @@ from services.fusion.estimators import (
     RATE,
     Estimator,
     FilterTuning,
+    KinematicTuning,
     RekfTuning,
     Row,
     RowResult,
@@ -51,6 +52,8 @@ class SensorSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     gate_nis: float = CHI2_1DOF_999
     max_gap_s: float = 0.05
     frozen_s: float = 0.25  # reject while the reading has repeated exactly for this long
+    #: accel row only: its std grows by this per m/s^2 that either IMU's |a| differs from g
+    std_per_excess_rad_per_mps2: float = 0.0
 
 
 def _default_sensors() -> dict[str, SensorSettings]:
@@ -72,12 +75,13 @@ def _default_sensors() -> dict[str, SensorSettings]:
 class FusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Everything the fusion needs to know; the fusion service's [params]."""
 
-    estimator: Literal["rekf", "ekf", "ukf", "kf"] = "rekf"
+    estimator: Literal["rekf", "ekf", "ukf", "kf", "kinematic"] = "rekf"
     fusion_rate_hz: float = 100.0
     lag_s: float = 0.015  # estimate at now - lag: one sample period (10 ms) + transport
     max_substep_s: float = 0.01
     tuning: FilterTuning = msgspec.field(default_factory=FilterTuning)
     rekf: RekfTuning = msgspec.field(default_factory=RekfTuning)
+    kinematic: KinematicTuning = msgspec.field(default_factory=KinematicTuning)
     sensors: dict[str, SensorSettings] = msgspec.field(default_factory=_default_sensors)
     pressure_max_gap_s: float = 0.2
     #: when every angle row has failed its gate for this long, the filter has lost the joint
@@ -118,7 +122,8 @@ class FusionCore:
         self.estimators: dict[str, Estimator] = {}
         for name in names:
             self.estimators[name] = make_estimator(name, self.settings.tuning,
-                                                   self.settings.rekf, self.joint)
+                                                   self.settings.rekf, self.joint,
+                                                   self.settings.kinematic)
         gap = {
             "imu": min(self.settings.sensors[r].max_gap_s for r in ("accel", "gyro", "gyro_rate")),
             "wire": self.settings.sensors["wire"].max_gap_s,
@@ -136,8 +141,11 @@ class FusionCore:
 
     # ---- input -----------------------------------------------------------------------------
 
-    def add_imu(self, t_s: float, theta_accel: float, theta_gyro: float, omega: float) -> None:
-        self.channels["imu"].add(t_s, (theta_accel, theta_gyro, omega), self._done())
+    def add_imu(self, t_s: float, theta_accel: float, theta_gyro: float, omega: float,
+                accel_excess_mps2: float = 0.0) -> None:
+        """One imu/angles sample; ``accel_excess_mps2`` = max over both IMUs of ||a| - g|."""
+        self.channels["imu"].add(t_s, (theta_accel, theta_gyro, omega, accel_excess_mps2),
+                                 self._done())
 
     def add_wire(self, t_s: float, theta_wire: float) -> None:
         self.channels["wire"].add(t_s, (theta_wire,), self._done())
@@ -181,16 +189,19 @@ class FusionCore:
                 continue
             value, stamp = found
             newest = max(newest, stamp)
-            rows.append(Row(name, value[component], index, cfg.std * cfg.std, cfg.gate_nis))
+            r_var = cfg.std * cfg.std
+            if name == "accel" and cfg.std_per_excess_rad_per_mps2 > 0.0:
+                # the IMUs feel more than gravity: the accelerometer angle is worth less
+                extra = cfg.std_per_excess_rad_per_mps2 * value[3]
+                r_var += extra * extra
+            rows.append(Row(name, value[component], index, r_var, cfg.gate_nis))
         return rows, missing, newest
 
     def _start_from(self, est: Estimator, rows: list[Row]) -> None:
         """Put an estimator on the measurements: mean angle, measured rate, initial P."""
         angles = [r.z for r in rows if r.index == ANGLE]
         rates = [r.z for r in rows if r.index == RATE]
-        est.x = [sum(angles) / len(angles), rates[0] if rates else 0.0]
-        t = self.settings.tuning
-        est.P = [[t.initial_angle_var_rad2, 0.0], [0.0, t.initial_rate_var_rad2_per_s2]]
+        est.start(sum(angles) / len(angles), rates[0] if rates else 0.0)
 
     def _watch_gates(self, name: str, est: Estimator, t_s: float, rows: list[Row],
                      results: list[RowResult]) -> None:
@@ -254,7 +265,8 @@ class FusionCore:
             for row_name, result in last_rows[name].items():
                 if result.status == "rejected" and name == self.primary:
                     self.rejected_counts[row_name] += 1
-            results[name] = TickResult(t_est_s, list(est.x), [list(r) for r in est.P],
+            x, p = est.output()
+            results[name] = TickResult(t_est_s, list(x), [list(r) for r in p],
                                        last_rows[name], newest)
         return results
 

@@ -17,6 +17,10 @@ symmetric positive definite; each row is gated on its normalised innovation squa
   model.discretize (stable at any dt), F = exp(A dt) in place of eq 3.11-3.15's Euler Jacobian.
 * ``REKF``: eq 3.23-3.27 with 3.20-3.22 (Einicke and White 1999), B_t and D_t configurable.
   With D_t = 0 and B_t = I it is the EKF exactly.
+* ``GyroDrivenKF`` ("kinematic"): for robots or rigs without a dynamic model, wires or
+  pressures. State (theta, b): the relative gyro rate drives the prediction,
+  theta' = omega_gyro - b, the accelerometer angle corrects it, b is the gyro's bias; its
+  output is (theta, omega_gyro - b) like every other estimator's.
 * ``UKF``: appendix C with Julier's sigma points, W0 = kappa / (n + kappa) = 0.4 (kappa = 4/3,
   so that n / (1 - W0) = n + kappa as eq C.5 writes); the update is linear because h is.
 """
@@ -71,6 +75,25 @@ class RekfTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
 
     b_t: list[list[float]] = msgspec.field(default_factory=lambda: [[1.0, 0.0], [0.0, 1.0]])
     d_t: dict[str, tuple[float, float]] = {}
+
+
+class KinematicTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Noise of the gyro-driven kinematic estimator.
+
+    Attributes
+    ----------
+    rate_noise_psd_rad2_per_s : float
+        White noise of the relative gyro rate as it enters the angle (angle random walk,
+        plus what a soft mount's wobble adds): the angle's variance grows by this times dt.
+    bias_walk_psd_rad2_per_s3 : float
+        Random walk of the gyro bias.
+    initial_bias_var_rad2_per_s2 : float
+        The bias's variance at start.
+    """
+
+    rate_noise_psd_rad2_per_s: float = 1e-5
+    bias_walk_psd_rad2_per_s3: float = 1e-8
+    initial_bias_var_rad2_per_s2: float = 1e-4
 
 
 @dataclass(slots=True)
@@ -155,6 +178,16 @@ class Estimator:
 
     def _propagate(self, u_pa: Vec3, dt_s: float) -> tuple[list[float], Matrix]:
         raise NotImplementedError
+
+    def start(self, angle_rad: float, rate_rps: float) -> None:
+        """Start from a measured angle and rate, with the initial P of the tuning."""
+        t = self.tuning
+        self.x = [angle_rad, rate_rps]
+        self.P = [[t.initial_angle_var_rad2, 0.0], [0.0, t.initial_rate_var_rad2_per_s2]]
+
+    def output(self) -> tuple[list[float], Matrix]:
+        """The estimate as (q, q_dot) and its covariance (what StateEstimate carries)."""
+        return self.x, self.P
 
     def update(self, rows: list[Row]) -> list[RowResult]:
         """Fuse the rows one by one (eq 3.20-3.22 in Joseph form); gate each on its NIS.
@@ -375,15 +408,71 @@ class UKF(Estimator):
         self.x_prior, self.P_prior = self.x, self.P
 
 
+@dataclass
+class GyroDrivenKF(Estimator):
+    """Kinematic estimator: the gyro drives theta, the accelerometer corrects it.
+
+    State x = (theta [rad], b [rad/s]), b the relative gyro rate's bias. Predict with the rate
+    row's z = omega_gyro (the newest one; held when a tick has none):
+    theta_k+1 = theta_k + dt (omega_gyro - b_k), b_k+1 = b_k, F = [[1, -dt], [0, 1]],
+    Q = diag(q_w dt, q_b dt). Update with the angle rows (H = [1 0]) in the shared Joseph
+    form; the rate row is the input, not a measurement, and is reported fused.
+    """
+
+    name = "kinematic"
+    kinematic: KinematicTuning = field(default_factory=KinematicTuning)
+    omega_gyro_rps: float = 0.0
+    rate_var: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.x = [self.x[0], 0.0]
+        self.P = [[self.P[0][0], 0.0], [0.0, self.kinematic.initial_bias_var_rad2_per_s2]]
+
+    def start(self, angle_rad: float, rate_rps: float) -> None:
+        self.x = [angle_rad, 0.0]
+        self.omega_gyro_rps = rate_rps
+        self.P = [[self.tuning.initial_angle_var_rad2, 0.0],
+                  [0.0, self.kinematic.initial_bias_var_rad2_per_s2]]
+
+    def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
+        for row in rows or ():
+            if row.index == RATE and math.isfinite(row.z):
+                self.omega_gyro_rps, self.rate_var = row.z, row.r_var
+                break
+        theta, b = self.x
+        k = self.kinematic
+        self.Q = [[k.rate_noise_psd_rad2_per_s * dt_s, 0.0],
+                  [0.0, k.bias_walk_psd_rad2_per_s3 * dt_s]]
+        self.P = propagate_covariance([[1.0, -dt_s], [0.0, 1.0]], self.P, self.Q)
+        self.x = [theta + dt_s * (self.omega_gyro_rps - b), b]
+        self.x_prior, self.P_prior = self.x, self.P
+
+    def update(self, rows: list[Row]) -> list[RowResult]:
+        angle_rows = [r for r in rows if r.index == ANGLE]
+        results = super().update(angle_rows)
+        return results + [RowResult(r.name, "fused", 0.0, r.r_var, 0.0)
+                          for r in rows if r.index == RATE]
+
+    def output(self) -> tuple[list[float], Matrix]:
+        (p00, p01), (_, p11) = self.P
+        # omega = omega_gyro - b: var = var(b) + the gyro's, cov(theta, omega) = -cov(theta, b)
+        return ([self.x[0], self.omega_gyro_rps - self.x[1]],
+                [[p00, -p01], [-p01, p11 + self.rate_var]])
+
+
 ESTIMATORS: dict[str, type[Estimator]] = {
-    "rekf": REKF, "ekf": EKF, "ukf": UKF, "kf": KinematicKF,
+    "rekf": REKF, "ekf": EKF, "ukf": UKF, "kf": KinematicKF, "kinematic": GyroDrivenKF,
 }
 
 
 def make_estimator(name: str, tuning: FilterTuning, rekf: RekfTuning,
-                   joint: JointParameters = NOMINAL) -> Estimator:
+                   joint: JointParameters = NOMINAL,
+                   kinematic: KinematicTuning | None = None) -> Estimator:
     """The estimator called ``name`` (a key of ESTIMATORS) with the given tuning."""
     cls = ESTIMATORS[name]
     if cls is REKF:
         return REKF(joint=joint, tuning=tuning, rekf=rekf)
+    if cls is GyroDrivenKF:
+        return GyroDrivenKF(joint=joint, tuning=tuning, kinematic=kinematic or KinematicTuning())
     return cls(joint=joint, tuning=tuning)

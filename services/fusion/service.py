@@ -13,6 +13,7 @@ import math
 import threading
 import time
 
+from model.sensor_geometry import accel_excess_mps2
 from schemas import (
     ImuAngles,
     Message,
@@ -55,7 +56,9 @@ class FusionService(Service):
         t_s = m.t_ns * NS
         with self.lock:
             if isinstance(m, ImuAngles):
-                self.core.add_imu(t_s, m.theta_accel_rad, m.theta_gyro_rad, m.omega_gyro_rps)
+                self.core.add_imu(t_s, m.theta_accel_rad, m.theta_gyro_rad, m.omega_gyro_rps,
+                                  accel_excess_mps2(m.accel_norm_base_mps2,
+                                                    m.accel_norm_tip_mps2))
             elif isinstance(m, WireSample):
                 self.core.add_wire(t_s, m.theta_wire_rad)
             elif isinstance(m, PressureMeasured):

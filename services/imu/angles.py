@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import msgspec
+
 from model.rest_calibration import trimmed_mean
 from model.sensor_geometry import THESIS_MOUNT, Mount, accel_angle_rad, gyro_relative_rate_rps
 
@@ -48,12 +50,19 @@ class ImuAngleTracker:
         How long the robot rests at start; offsets are averaged over it (0: no alignment).
     base, tip : Mount
         Each IMU's bending axis and "up" in its own axes.
+    zero_accel : bool
+        Take the accelerometer angle at rest as zero (the thesis's alignment at the origin).
+        False when the mounts are known and the joint may rest anywhere: the rest window then
+        only measures the gyro bias, and the integrated gyro angle starts from the
+        accelerometer's angle at rest.
     """
 
     def __init__(
         self, calibration_s: float = 2.0, base: Mount = THESIS_MOUNT, tip: Mount = THESIS_MOUNT,
-        motion_rps: float = 0.05,
+        motion_rps: float = 0.05, zero_accel: bool = True,
     ) -> None:
+        self.zero_accel = zero_accel
+        self.rest_angle_rad = 0.0
         self.calibration_s = calibration_s
         self.motion_rps = motion_rps
         self.ended_by_motion = False
@@ -77,6 +86,8 @@ class ImuAngleTracker:
         raw_rate = gyro_relative_rate_rps(gyro_base, gyro_tip, self.base, self.tip)
         if self._t0 is None:
             self._t0 = t_s
+            if not self.zero_accel:
+                self.theta_gyro_rad = raw_angle  # the joint starts where the mounting says
         if not self.calibrated:
             if self._n >= 10 and abs(raw_rate - self.gyro_bias_rps) > self.motion_rps:
                 self.calibrated = True  # the joint moved: keep the offsets measured at rest
@@ -85,7 +96,9 @@ class ImuAngleTracker:
                 self._angles.append(raw_angle)
                 self._rates.append(raw_rate)
                 self._n += 1
-                self.accel_offset_rad = trimmed_mean(self._angles)
+                self.rest_angle_rad = trimmed_mean(self._angles)
+                if self.zero_accel:
+                    self.accel_offset_rad = self.rest_angle_rad
                 self.gyro_bias_rps = sum(self._rates) / len(self._rates)
                 if t_s - self._t0 >= self.calibration_s:
                     self.calibrated = True
@@ -94,7 +107,8 @@ class ImuAngleTracker:
             # trapezoidal integration of the relative rate between samples
             self.theta_gyro_rad += 0.5 * (rate + self._rate_last) * (t_s - self._t_last)
         if not self.calibrated:
-            self.theta_gyro_rad = 0.0  # at rest: the angle is zero by definition
+            # at rest: the angle is the accelerometer's (zero when that defines the origin)
+            self.theta_gyro_rad = self.rest_angle_rad - self.accel_offset_rad
         self._t_last = t_s
         self._rate_last = rate
         return ImuAngleSample(
@@ -106,3 +120,49 @@ class ImuAngleTracker:
             accel_norm_tip_mps2=math.sqrt(sum(a * a for a in accel_tip)),
             calibrated=self.calibrated,
         )
+
+
+def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    n = math.sqrt(sum(c * c for c in v))
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+class MountSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One IMU's bending axis and 'up' in its own axes (default: the thesis's eq 3.5).
+
+    ``axis``: a positive bend is a right-handed rotation about it; ``up``: perpendicular to
+    it, pointing up when the joint is straight (the accelerometer angle's zero). Both are
+    normalised; they must not be parallel.
+    """
+
+    axis: tuple[float, float, float] = (-1.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    def mount(self) -> Mount:
+        return Mount(_unit(self.axis), _unit(self.up))
+
+
+class ImuAngleSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """How the two IMUs make the bending angles: their mounting and the rest alignment.
+
+    The ``[imu]`` table of a rig file (``softfuse calibrate`` writes one; ``softfuse import``
+    and ``softfuse replay`` read it); the imu service takes the same fields in its params.
+    """
+
+    calibration_s: float = 2.0
+    zero_accel: bool = True
+    base_mount: MountSettings = msgspec.field(default_factory=MountSettings)
+    tip_mount: MountSettings = msgspec.field(default_factory=MountSettings)
+
+    def __post_init__(self) -> None:
+        for name in ("base_mount", "tip_mount"):
+            m = getattr(self, name)
+            a, u = _unit(m.axis), _unit(m.up)
+            if not all(math.isfinite(c) for c in a + u):
+                raise ValueError(f"{name}: axis and up must be non-zero finite vectors")
+            if abs(sum(x * y for x, y in zip(a, u, strict=True))) > 1e-3:
+                raise ValueError(f"{name}: up {m.up} must be perpendicular to axis {m.axis}")
+
+    def tracker(self) -> ImuAngleTracker:
+        return ImuAngleTracker(self.calibration_s, self.base_mount.mount(),
+                               self.tip_mount.mount(), zero_accel=self.zero_accel)

@@ -14,20 +14,12 @@ import msgspec
 from drivers.bno055 import BASE_ADDRESS, MODE_ACCGYRO, TIP_ADDRESS, Bno055
 from drivers.buses import open_i2c
 from drivers.errors import DeviceError
-from model.sensor_geometry import Mount
 from schemas import ImuAngles, ImuRaw, keys
-from services.imu.angles import ImuAngleTracker
+from services.imu.angles import ImuAngleSettings, MountSettings
 from services.runtime import Service, now_ns, run_service
 from sim.devices.rigs import EmulationParams, emulated_world
 
 log = logging.getLogger("softfuse")
-
-
-class MountSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """One IMU's bending axis and 'up' in its own axes (default: the thesis's eq 3.5)."""
-
-    axis: tuple[float, float, float] = (-1.0, 0.0, 0.0)
-    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
 
 class ImuParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
@@ -36,6 +28,7 @@ class ImuParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
     tip_address: int = TIP_ADDRESS
     rate_hz: float = 100.0
     calibration_s: float = 2.0  # the robot rests this long at start: offsets are measured
+    zero_accel: bool = True  # the accelerometer angle at rest is zero (the thesis's alignment)
     base_mount: MountSettings = msgspec.field(default_factory=MountSettings)
     tip_mount: MountSettings = msgspec.field(default_factory=MountSettings)
 
@@ -59,11 +52,9 @@ class ImuService(Service):
             bus, bus_name = open_i2c(params.bus), params.bus
         self.base = Bno055(bus, bus_name, params.base_address)
         self.tip = Bno055(bus, bus_name, params.tip_address)
-        self.tracker = ImuAngleTracker(
-            params.calibration_s,
-            Mount(params.base_mount.axis, params.base_mount.up),
-            Mount(params.tip_mount.axis, params.tip_mount.up),
-        )
+        self.tracker = ImuAngleSettings(
+            calibration_s=params.calibration_s, zero_accel=params.zero_accel,
+            base_mount=params.base_mount, tip_mount=params.tip_mount).tracker()
         self.raw = {
             "base": node.publisher(keys.imu_raw("base"), ImuRaw),
             "tip": node.publisher(keys.imu_raw("tip"), ImuRaw),

@@ -1,0 +1,85 @@
+"""``softfuse import csv``, ``softfuse replay`` and ``softfuse calibrate``: recordings in, figures
+and rig files out. Every user error is one line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from orchestration.rig_config import load_rig
+from recording.csv_import import CsvLayoutError, import_folder
+from recording.mcap_file import RecordingError, RecordingWriter
+from services.fusion.estimators import ESTIMATORS
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"softfuse {command}: {message}", file=sys.stderr)
+    return 2
+
+
+def run_import_csv(folder: str, output: str, mount: str | None, rig_file: str | None,
+                   robot: str) -> int:
+    rig = load_rig(rig_file)
+    out = Path(output)
+    partial = out.with_name(out.name + ".partial")
+    try:
+        with RecordingWriter(partial) as writer:
+            counts = import_folder(folder, writer, mount, rig.imu, robot)
+    except CsvLayoutError as exc:
+        partial.unlink(missing_ok=True)
+        return _fail("import", str(exc))
+    partial.replace(out)
+    total = sum(counts.values())
+    print(f"wrote {out}: {total} messages")
+    for key, n in sorted(counts.items()):
+        print(f"  {key:40s} {n:7d}")
+    return 0
+
+
+def run_replay(path: str, fast: bool, estimators: list[str] | None, rig_file: str | None,
+               as_json: bool) -> int:
+    from orchestration.replay import replay_offline
+
+    if not fast:
+        return _fail("replay", "re-publishing a recording on Zenoh with its original timing "
+                     "comes with the laptop issue; use --fast to re-run the fusion offline")
+    for name in estimators or []:
+        if name not in ESTIMATORS:
+            return _fail("replay", f"no estimator {name!r} (known: {', '.join(ESTIMATORS)})")
+    rig = load_rig(rig_file)
+    try:
+        result = replay_offline(path, rig, estimators)
+    except RecordingError as exc:
+        return _fail("replay", str(exc))
+    if as_json:
+        print(json.dumps(result.as_json()))
+        return 0
+    print(f"{path}: RMSE against mocap/angle [deg] (default estimator: {result.default})")
+    for name, value in result.rmse_mocap_deg.items():
+        label = {"accel": "accelerometer angle alone", "gyro": "integrated gyro alone"}.get(
+            name, name)
+        print(f"  {label:28s} {value:7.3f}" if math.isfinite(value) else
+              f"  {label:28s}     n/a (no mocap/angle)")
+    return 0
+
+
+def run_calibrate(path: str, output: str, rig_file: str | None) -> int:
+    from orchestration.calibrate import calibrate, write_calibration
+
+    rig = load_rig(rig_file)
+    try:
+        new, report = calibrate(path, rig)
+    except (RecordingError, ValueError) as exc:
+        return _fail("calibrate", str(exc))
+    write_calibration(output, new, report, path)
+    print(f"wrote {output}")
+    print(f"  base axis {tuple(round(v, 4) for v in report['base_axis'])} "
+          f"({report['base_axis_moved_deg']:.1f} deg from the prior)")
+    print(f"  tip axis  {tuple(round(v, 4) for v in report['tip_axis'])} "
+          f"({report['tip_axis_moved_deg']:.1f} deg from the prior)")
+    print(f"  median residual of the hinge constraint {report['residual_median_rps']:.4f} "
+          f"rad/s over {report['samples']} samples; accelerometer-gyro agreement "
+          f"{report['accel_gyro_correlation']:.3f}")
+    return 0
