@@ -120,6 +120,9 @@ class Observer:
         rmse = self.rmse_deg(window_s=2.0)
         if rmse is not None:
             parts.append(f"{self.estimator} error {rmse:.2f} deg RMS (last 2 s)")
+        rmse_mocap = self.rmse_deg(window_s=2.0, against="mocap")
+        if rmse_mocap is not None:
+            parts.append(f"vs mocap {rmse_mocap:.2f} deg")
         for name, h in sorted(health.items()):
             rate = sum(h.rate_hz.values())
             parts.append(f"{name}: {rate:.0f} msg/s")
@@ -272,7 +275,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
     latency: dict[str, float] = {}
     for name, values, minus in (("estimate", observer.latency_ms, 0.0),
                                 ("estimate_beyond_lag", observer.beyond_lag_ms, lag_ms),
-                                ("command_to_dac", observer.command_latency_ms, 0.0)):
+                                ("command", observer.command_latency_ms, 0.0)):
         arr = np.array(values) - minus
         if arr.size:
             latency[f"{name}_p50"] = round(float(np.percentile(arr, 50)), 3)
@@ -304,9 +307,9 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
                   f"p99 {latency['estimate_p99']} ms; published beyond the {lag_ms:.0f} ms "
                   f"alignment lag: p50 {latency['estimate_beyond_lag_p50']} ms, "
                   f"p99 {latency['estimate_beyond_lag_p99']} ms")
-        if "command_to_dac_p50" in latency:
+        if "command_p50" in latency:
             print(f"acquisition -> DAC written (everything included): p50 "
-                  f"{latency['command_to_dac_p50']} ms, p99 {latency['command_to_dac_p99']} ms")
+                  f"{latency['command_p50']} ms, p99 {latency['command_p99']} ms")
         if cpu:
             print("CPU per process [% of one core]: " + ", ".join(
                 f"{name} {value}" for name, value in sorted(cpu.items())))

@@ -55,4 +55,5 @@ def test_distributed_closed_loop_tracks_like_the_offline_one(tmp_path):
     for key in ("control/reference", "valves/command", "sim/regulators", "state/estimate"):
         row = out["messages"][f"softfuse/trunk/{key}"]
         assert row["sent"] > 1000 and row["dropped"] == 0, (key, row)
-    assert {"command_to_dac_p99", "estimate_beyond_lag_p99"} <= set(out["latency_ms"])
+    assert {"estimate_p50", "estimate_p99", "command_p50", "command_p99",
+            "estimate_beyond_lag_p99"} <= set(out["latency_ms"])
