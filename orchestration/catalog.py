@@ -16,8 +16,8 @@ SERVICES: dict[str, str] = {
     "lqg": "services.lqg.service",
 }
 
-#: services of DESIGN.md that later issues build; named so the error can say so
-PLANNED = ("log",)
+#: softfuse commands that are not services, named so the error can say so
+COMMANDS = ("log", "sim", "eval", "replay", "import", "calibrate", "sysid")
 
 
 class UnknownService(LookupError):
@@ -25,8 +25,9 @@ class UnknownService(LookupError):
 
     def __init__(self, name: str) -> None:
         available = ", ".join(sorted(SERVICES))
-        if name in PLANNED:
-            text = f"service {name!r} is not built yet in this version (available: {available})"
+        if name in COMMANDS:
+            text = (f"{name!r} is a command, not a service: `softfuse {name} --help` "
+                    f"(services: {available})")
         else:
             text = f"no service named {name!r} (available: {available})"
         super().__init__(text)

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 from orchestration.catalog import (
-    PLANNED,
     SERVICES,
     UnknownService,
     service_description,
@@ -23,10 +22,7 @@ pneumatic soft robot joint, as Zenoh microservices.
 
 Built so far: the message contract, the service runtime, the PCC model and its estimators
 (REKF, EKF, UKF, kinematic KF, gyro-driven kinematic), the imu, wire, valves, fusion, lqg and
-monitor services over real or emulated chips, the simulated robot, and the tools below.
-Not built yet: {}.""".format(
-    ", ".join(PLANNED)
-)
+monitor services over real or emulated chips, the simulated robot, and the tools below."""
 
 
 def _run_help() -> str:
@@ -91,6 +87,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
 
     sub.add_parser("router", help="run a standalone Zenoh router (`softfuse router --help`)")
+
+    p = sub.add_parser("log", help="watch, plot (rerun) and record (MCAP) what a robot publishes")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="the robot's router (default tcp/127.0.0.1:7447, where softfuse sim "
+                        "serves)")
+    p.add_argument("--robot", default="trunk", help="robot name (default trunk)")
+    p.add_argument("--keys", metavar="EXPR",
+                   help="key expression below softfuse/{robot}/ (default: everything)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every message to MCAP")
+    p.add_argument("--rerun", action="store_true", help="plot in a rerun viewer spawned here")
+    p.add_argument("--rerun-connect", metavar="URL", help="plot in a running rerun viewer")
+    p.add_argument("--rrd", metavar="FILE.rrd", help="write the rerun plots to an .rrd file")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
 
     p = sub.add_parser("import", help="make a softfuse recording (MCAP) from other formats")
     fmt = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
@@ -196,6 +205,11 @@ def main(argv: list[str] | None = None) -> int:
             return _up(args.host, args.hosts)
         if args.command == "units":
             return _units(args.host, args.hosts, args.output)
+        if args.command == "log":
+            from orchestration.log_command import run_log
+
+            return run_log(args.connect or ["tcp/127.0.0.1:7447"], args.robot, args.keys,
+                           args.record, args.rerun, args.rerun_connect, args.rrd, args.duration)
         if args.command == "import":
             from orchestration.recording_commands import run_import_csv
 

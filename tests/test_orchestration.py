@@ -32,12 +32,12 @@ def test_packaged_hosts_file_describes_the_four_hosts_and_sim():
         assert deployment.hosts[name].zenoh.connect == ["tcp/pi-high.local:7447"]
 
 
-def test_unbuilt_services_are_named_clearly(tmp_path):
+def test_unknown_services_are_named_clearly(tmp_path):
     path = tmp_path / "hosts.toml"
     path.write_text(default_hosts_text().replace('services = ["monitor"]',
                                                  'services = ["monitor", "log"]'))
     deployment, source = load_deployment(str(path))
-    with pytest.raises(ConfigError, match="not built yet") as info:
+    with pytest.raises(ConfigError, match="'log' is a command, not a service") as info:
         host_spec(deployment, "laptop", source)
     assert info.value.field == "hosts.laptop.services"
     # every host of the shipped file runs only services that exist
@@ -135,7 +135,7 @@ def test_help_describes_what_exists():
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("run", "log"), "not built yet"),
+        (("run", "log"), "is a command, not a service"),
         (("run", "lqg", "--set", "horizon=3"), "params.horizon"),
         (("run", "teleport"), "no service named 'teleport'"),
         (("run", "plant", "--set", "rate_hz=fast"), "params.rate_hz"),

@@ -1,0 +1,98 @@
+"""``softfuse log`` as a process over a real router: records every message to MCAP and to an
+.rrd file, counts sequence gaps, and finishes both files on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from test_integration_processes import _spawn, _stop
+
+from orchestration.supervisor import wait_for_tcp
+from recording.mcap_file import read_recording
+from schemas import EstimatorName, ImuAngles, StateEstimate, encode, keys
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
+
+ROBOT = "logtest"
+N = 400
+
+
+def _logger(endpoint: str, *args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "orchestration.cli", "log", "--connect", endpoint,
+         "--robot", ROBOT, *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_ready(proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if "softfuse log:" in line:
+            return
+        if proc.poll() is not None:
+            break
+    raise AssertionError(f"softfuse log did not start: {proc.stderr.read()}")
+
+
+def test_log_records_every_message_to_mcap_and_rrd_and_reports_gaps(endpoint, tmp_path):
+    pytest.importorskip("rerun")
+    router = _spawn("router", "--listen", endpoint)
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        mcap_path, rrd_path = tmp_path / "run.mcap", tmp_path / "run.rrd"
+        log = _logger(endpoint, "--record", str(mcap_path), "--rrd", str(rrd_path))
+        _wait_ready(log)
+        time.sleep(1.0)  # the subscription reaches the router
+        with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
+            angles = session.declare_publisher(keys.full_key(ROBOT, keys.IMU_ANGLES))
+            estimate = session.declare_publisher(keys.full_key(ROBOT, keys.STATE_ESTIMATE))
+            for k in range(N):
+                t_ns = time.time_ns()
+                angles.put(encode(ImuAngles(t_ns=t_ns, seq=k, theta_accel_rad=0.01 * k,
+                                            theta_gyro_rad=0.0, omega_gyro_rps=0.0,
+                                            accel_norm_base_mps2=9.8,
+                                            accel_norm_tip_mps2=9.8)))
+                # every 10th estimate is never sent: the logger must see 40 gaps
+                if k % 10 != 5:
+                    estimate.put(encode(StateEstimate(
+                        t_ns=t_ns, seq=k, estimator=EstimatorName.REKF, theta_rad=0.1,
+                        omega_rps=0.0, covariance=(1e-4, 0.0, 0.0, 1e-3),
+                        t_newest_sample_ns=t_ns)))
+                if k == 7:
+                    angles.put(b"\x00garbage")  # dropped and counted, never recorded
+                time.sleep(0.002)
+            time.sleep(1.0)
+        log.send_signal(signal.SIGINT)  # Ctrl-C: the files are finished, nothing lost
+        out, err = log.communicate(timeout=20)
+        assert log.returncode == 0, err
+        assert "Traceback" not in err
+        records = list(read_recording(mcap_path))
+        by_key: dict[str, list] = {}
+        for r in records:
+            by_key.setdefault(r.key, []).append(r.message)
+        got_angles = by_key[keys.full_key(ROBOT, keys.IMU_ANGLES)]
+        got_estimates = by_key[keys.full_key(ROBOT, keys.STATE_ESTIMATE)]
+        assert [m.seq for m in got_angles] == list(range(N))
+        assert len(got_estimates) == N - N // 10
+        assert got_angles[123].theta_accel_rad == pytest.approx(1.23)
+        assert f"{N + N - N // 10} messages, {N // 10} lost (sequence gaps), 1 undecodable" in out
+        # the .rrd holds one row per plotted value
+        from rerun.chunk import RrdReader
+
+        rows: dict[str, int] = {}
+        for chunk in RrdReader(rrd_path).stream():
+            if not chunk.is_static:
+                rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        assert rows["/angle/accel_deg"] == N
+        assert rows["/angle/estimate_deg"] == N - N // 10
+        assert rows["/angle/estimate_plus_2sigma_deg"] == N - N // 10
+    finally:
+        _stop(router)
