@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
         "fig 4.8.",
     )
     p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
-                   help="scenario names, `all` (default) or `sweep`")
+                   help="scenario names, `all` (default), `sweep`, or `bode [BASE]` (the "
+                        "estimate's error over frequency)")
     p.add_argument("--scenarios", dest="scenarios_file", metavar="FILE",
                    help="scenario file (default: the packaged copy of the benchmark)")
     p.add_argument("--estimator", action="append", metavar="NAME",
@@ -110,10 +111,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rig", metavar="FILE", help="rig file: the IMUs' mounting for imu/angles")
     q.add_argument("--robot", default="trunk", help="robot name in the keys (default trunk)")
 
-    p = sub.add_parser("replay", help="re-run the fusion on a recording (--fast)")
+    p = sub.add_parser("replay", help="re-publish a recording on Zenoh, or re-run the fusion "
+                       "on it offline (--fast)")
     p.add_argument("recording", metavar="FILE.mcap")
     p.add_argument("--fast", action="store_true",
                    help="offline, as fast as possible, reporting RMSE against mocap/angle")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="re-publish at X times the recorded pace (default 1)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="router to publish through (default tcp/127.0.0.1:7447)")
     p.add_argument("--estimator", action="append", metavar="NAME",
                    help="estimator to run (repeatable; default: the rig's)")
     p.add_argument("--rig", metavar="FILE",
@@ -125,6 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", metavar="FILE.mcap")
     p.add_argument("-o", "--output", metavar="RIG.toml", required=True)
     p.add_argument("--rig", metavar="FILE", help="the prior rig file (default: the defaults)")
+
+    p = sub.add_parser("sysid", help="fit K, D, alpha and the chambers' lags to a recording")
+    p.add_argument("recording", metavar="FILE.mcap")
+    p.add_argument("-o", "--output", metavar="FILE.toml",
+                   help="parameter file for the fusion and lqg services (--config FILE)")
+    p.add_argument("--json", action="store_true", help="the fit as one JSON object")
 
     p = sub.add_parser("units", help="write systemd unit files for one host's services")
     p.add_argument("host", metavar="HOST")
@@ -217,7 +229,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "replay":
             from orchestration.recording_commands import run_replay
 
-            return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json)
+            return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
+                              args.speed, args.connect)
+        if args.command == "sysid":
+            from orchestration.recording_commands import run_sysid
+
+            return run_sysid(args.recording, args.output, args.json)
         if args.command == "calibrate":
             from orchestration.recording_commands import run_calibrate
 

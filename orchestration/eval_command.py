@@ -89,6 +89,9 @@ def run_eval(
     png: str | None = None, jobs: int | None = None,
 ) -> int:
     scenarios = load_scenarios(scenarios_file)
+    if names and names[0] == "bode":
+        return run_bode(scenarios, names[1:], estimators or ["rekf", "kf"], as_json,
+                        png or "bode.png", jobs)
     estimators = estimators or DEFAULT_ESTIMATORS
     for e in estimators:
         if e not in ESTIMATORS:
@@ -160,4 +163,41 @@ def run_eval(
         print(f"{s['name']}: skipped ({s['reason']})")
     if sweep_selected is not None:
         print(f"wrote {png}")
+    return 0
+
+
+def run_bode(scenarios: dict[str, Scenario], rest: list[str], estimators: list[str],
+             as_json: bool, png: str, jobs: int | None) -> int:
+    """``softfuse eval bode [BASE]``: the estimate's error over frequency (orchestration.bode)."""
+    from orchestration.bode import DEFAULT_FREQUENCIES_HZ, bode, bode_png, sufficient_up_to_hz
+
+    base_name = rest[0] if rest else "sine25"
+    base = scenarios.get(base_name)
+    if base is None or base.input != "pressure" or base.waveform != "sine":
+        print(f"softfuse eval bode: the base must be an open-loop sine scenario, got "
+              f"{base_name!r}", file=sys.stderr)
+        return 2
+    for e in estimators:
+        if e not in ESTIMATORS:
+            print(f"softfuse eval: no estimator {e!r}", file=sys.stderr)
+            return 2
+    rows = bode(base, estimators, DEFAULT_FREQUENCIES_HZ, jobs or (os.cpu_count() or 1))
+    bode_png(rows, estimators, png)
+    limits = {e: sufficient_up_to_hz(rows, e) for e in estimators}
+    if as_json:
+        print(json.dumps({"base": base_name, "points": rows, "sufficient_up_to_hz": limits}))
+        return 0
+    print(f"Estimate against truth over frequency (base {base_name}, {base.amplitude_psi:g} psi)")
+    print(f"{'f [Hz]':>7s} {'|q| [deg]':>9s} " + " ".join(
+        f"{e + ' rmse':>10s} {e + ' gain':>10s} {e + ' phase':>11s} {e + ' err@f':>10s}"
+        for e in estimators))
+    for r in rows:
+        cells = " ".join(f"{r['rmse_deg'][e]:10.3f} {r['gain'][e]:10.3f} "
+                         f"{r['phase_deg'][e]:11.2f} {r['relative_error'][e]:10.3f}"
+                         for e in estimators)
+        print(f"{r['frequency_hz']:7g} {r['truth_amplitude_deg']:9.2f} {cells}")
+    for e, f in limits.items():
+        print(f"{e}: error within 10 % of the motion up to {f:g} Hz" if f is not None else
+              f"{e}: error above 10 % of the motion already at the lowest frequency")
+    print(f"wrote {png}")
     return 0

@@ -7,13 +7,25 @@ system, run deterministically per seed and much faster than real time (``softfus
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from model.parameters import NOMINAL, PSI_TO_PA
 from model.sensor_geometry import accel_excess_mps2
-from schemas import ReferenceMode
+from schemas import (
+    ImuAngles,
+    ImuRaw,
+    Message,
+    MocapAngle,
+    PressureCommand,
+    PressureMeasured,
+    ReferenceMode,
+    SimTruth,
+    WireSample,
+    keys,
+)
 from services.fusion.core import FusionCore, FusionSettings
 from services.imu.angles import ImuAngleTracker
 from services.lqg.control import Controller, LqgSettings
@@ -55,6 +67,19 @@ class ScenarioResult:
         return out
 
 
+#: t = 0 of a simulated recording: 2026-01-01T00:00:00Z (stamps are unsigned, and a sample's
+#: jitter or its host's clock offset can put it just before t = 0)
+RECORD_EPOCH_NS = 1_767_225_600_000_000_000
+
+
+def _record_ns(t_s: float) -> int:
+    return RECORD_EPOCH_NS + round(t_s * 1e9)
+
+
+def _vec(v) -> tuple[float, float, float]:  # noqa: ANN001 - numpy or plain floats
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
 def _rmse_deg(t: np.ndarray, values: np.ndarray, ref_t: np.ndarray, ref: np.ndarray,
               lo: float, hi: float) -> tuple[float, float]:
     mask = (t >= lo) & (t <= hi) & (t >= ref_t[0]) & (t <= ref_t[-1])
@@ -72,6 +97,7 @@ def evaluate(
     settings: FusionSettings | None = None,
     keep_series: bool = False,
     lqg: LqgSettings | None = None,
+    record: Callable[[str, Message], None] | None = None,
 ) -> ScenarioResult:
     """Simulate ``scenario`` once and run every estimator on the same sensor streams.
 
@@ -79,6 +105,11 @@ def evaluate(
     loop (input = "angle"), the LQG controller (services.lqg) closes the loop on the first
     estimator's estimate at control_rate_hz, through the valves' safety logic; the other
     estimators run alongside on the same sensor streams.
+
+    ``record(relative_key, message)``, if given, receives what the services would have
+    published: imu/*/raw, imu/angles, wire/sample, valves/measured, valves/command (the
+    regulators' set point at each pressure sample), mocap/angle and sim/truth, with t_ns the
+    sample's time stamp from t = 0 at RECORD_EPOCH_NS (``sim.recording`` writes them to MCAP).
     """
     settings = settings or FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
     truth = scenario.truth
@@ -90,7 +121,7 @@ def evaluate(
     suite = SensorSuite(scenario, joint_true)
     imu_angles = ImuAngleTracker()
     wire_angle = WireAngleTracker(scenario.wire.radial_distance_m)
-    core = FusionCore(settings=settings, joint=NOMINAL, estimator_names=estimators)
+    core = FusionCore(settings=settings, estimator_names=estimators)
     reference = ScenarioReference(scenario)
     closed_loop = reference.mode == ReferenceMode.ANGLE
     controller = Controller(NOMINAL, scenario.control_rate_hz, lqg) if closed_loop else None
@@ -151,6 +182,20 @@ def evaluate(
                                   r.accel_tip_mps2, r.gyro_tip_rps)
             core.add_imu(r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps,
                          accel_excess_mps2(a.accel_norm_base_mps2, a.accel_norm_tip_mps2))
+            if record is not None:
+                t_ns = _record_ns(r.t_stamp_s)
+                record(keys.imu_raw("base"), ImuRaw(t_ns=t_ns, seq=k, device="base",
+                                                    accel_mps2=_vec(r.accel_base_mps2),
+                                                    gyro_rps=_vec(r.gyro_base_rps)))
+                record(keys.imu_raw("tip"), ImuRaw(t_ns=t_ns, seq=k, device="tip",
+                                                   accel_mps2=_vec(r.accel_tip_mps2),
+                                                   gyro_rps=_vec(r.gyro_tip_rps)))
+                record(keys.IMU_ANGLES, ImuAngles(
+                    t_ns=t_ns, seq=k, theta_accel_rad=float(a.theta_accel_rad),
+                    theta_gyro_rad=float(a.theta_gyro_rad),
+                    omega_gyro_rps=float(a.omega_gyro_rps),
+                    accel_norm_base_mps2=float(a.accel_norm_base_mps2),
+                    accel_norm_tip_mps2=float(a.accel_norm_tip_mps2)))
             for name, value in (("accel", a.theta_accel_rad), ("gyro", a.theta_gyro_rad)):
                 sensor_t[name].append(r.t_stamp_s)
                 sensor_true_t[name].append(t_s)
@@ -161,6 +206,11 @@ def evaluate(
                 continue
             theta = wire_angle.update(r.t_stamp_s, r.l1_m, r.l2_m)
             core.add_wire(r.t_stamp_s, theta)
+            if record is not None:
+                record(keys.WIRE_SAMPLE, WireSample(t_ns=_record_ns(r.t_stamp_s), seq=k,
+                                                    l1_m=float(r.l1_m), l2_m=float(r.l2_m),
+                                                    theta_wire_rad=float(theta),
+                                                    raw_codes=(0, 0)))
             sensor_t["wire"].append(r.t_stamp_s)
             sensor_true_t["wire"].append(t_s)
             sensor_v["wire"].append(theta)
@@ -168,6 +218,17 @@ def evaluate(
             r = suite.pressure.read(k, state)
             if r is not None:
                 core.add_pressure(r.t_stamp_s, r.pressure_pa)
+            if record is not None:
+                t_ns = _record_ns(t_s)
+                record(keys.VALVES_COMMAND, PressureCommand(
+                    t_ns=t_ns, seq=k, pressure_pa=_vec(plant.command_pa), t_source_ns=t_ns))
+                record(keys.SIM_TRUTH, SimTruth(
+                    t_ns=t_ns, seq=k, theta_rad=float(plant.x[0]), omega_rps=float(plant.x[1]),
+                    alpha_rps2=float(plant.qdd_rps2), pressure_pa=_vec(plant.pressure_pa),
+                    command_pa=_vec(plant.command_pa)))
+                if r is not None:
+                    record(keys.VALVES_MEASURED, PressureMeasured(
+                        t_ns=_record_ns(r.t_stamp_s), seq=k, pressure_pa=_vec(r.pressure_pa)))
         elif kind == "control":  # the lqg service on pi-high's clock, the valves on pi-low
             _, q_ref, w_ref, _ = reference.at(t_s)
             if reference.resting(t_s):
@@ -185,6 +246,10 @@ def evaluate(
             if r is not None:
                 mocap_t.append(r.t_stamp_s)
                 mocap_v.append(r.value)
+                if record is not None:
+                    record(keys.MOCAP_ANGLE, MocapAngle(t_ns=_record_ns(r.t_stamp_s), seq=k,
+                                                        frame=k, theta_rad=float(r.value),
+                                                        tracking_valid=True))
         else:  # fusion tick on pi-high's clock
             t_est = t_s - settings.lag_s
             results = core.tick(t_est)

@@ -39,12 +39,26 @@ def run_import_csv(folder: str, output: str, mount: str | None, rig_file: str | 
 
 
 def run_replay(path: str, fast: bool, estimators: list[str] | None, rig_file: str | None,
-               as_json: bool) -> int:
-    from orchestration.replay import replay_offline
+               as_json: bool, speed: float = 1.0, connect: list[str] | None = None) -> int:
+    from orchestration.replay import replay_offline, republish
 
     if not fast:
-        return _fail("replay", "re-publishing a recording on Zenoh with its original timing "
-                     "comes with the laptop issue; use --fast to re-run the fusion offline")
+        import signal
+        import threading
+
+        if not (math.isfinite(speed) and speed > 0):
+            return _fail("replay", f"--speed must be > 0, got {speed!r}")
+        if estimators:
+            return _fail("replay", "--estimator re-runs the fusion offline: add --fast")
+        stop = threading.Event()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, lambda *_: stop.set())
+        try:
+            counts = republish(path, speed, connect or ["tcp/127.0.0.1:7447"], stop)
+        except RecordingError as exc:
+            return _fail("replay", str(exc))
+        print(f"re-published {sum(counts.values())} messages of {path} at {speed:g}x")
+        return 0
     for name in estimators or []:
         if name not in ESTIMATORS:
             return _fail("replay", f"no estimator {name!r} (known: {', '.join(ESTIMATORS)})")
@@ -82,4 +96,32 @@ def run_calibrate(path: str, output: str, rig_file: str | None) -> int:
     print(f"  median residual of the hinge constraint {report['residual_median_rps']:.4f} "
           f"rad/s over {report['samples']} samples; accelerometer-gyro agreement "
           f"{report['accel_gyro_correlation']:.3f}")
+    return 0
+
+
+def run_sysid(path: str, output: str | None, as_json: bool) -> int:
+    from orchestration.sysid import parameter_file, sysid
+
+    try:
+        joint, report = sysid(path)
+    except RecordingError as exc:
+        return _fail("sysid", str(exc))
+    if output:
+        Path(output).write_text(parameter_file(joint, report, path))
+    if as_json:
+        print(json.dumps(report))
+        return 0
+    print(f"{path}: fitted on {report['samples']['angles']} mocap angles "
+          f"(set points from {report['set_points_from']})")
+    scales = report["scales_of_prior"]
+    print(f"  K     = {report['stiffness_nm_per_rad']:.4f} N m/rad   "
+          f"({scales['stiffness']:.3f} x table B.1)")
+    print(f"  D     = {report['damping_nms_per_rad']:.4f} N m s/rad ({scales['damping']:.3f} x)")
+    print(f"  alpha = {report['alpha_nm_per_pa']:.4e} N m/Pa  ({scales['alpha']:.3f} x)")
+    print(f"  chambers: inflate tau {report['inflate_tau_s']:.3f} s, deflate tau "
+          f"{report['deflate_tau_s']:.3f} s")
+    print(f"  residuals: angle {report['angle_rms_residual_deg']:.3f} deg RMS, pressure "
+          f"{report['pressure_rms_residual_pa']:.0f} Pa RMS")
+    if output:
+        print(f"wrote {output}")
     return 0

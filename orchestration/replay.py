@@ -1,4 +1,5 @@
-"""Offline replay: the fusion re-run on a recording's sensor streams (``softfuse replay --fast``).
+"""Replay: a recording re-published on Zenoh (``softfuse replay``), or the fusion re-run on its
+sensor streams offline (``softfuse replay --fast``).
 
 The recording's messages are taken in acquisition-time order (their ``t_ns``), as the fusion
 service would have buffered them; ticks at fusion_rate_hz estimate at t - lag, exactly as the
@@ -11,6 +12,8 @@ accelerometer-only and gyro-only angles, is compared with ``mocap/angle``.
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,8 +23,10 @@ from model.sensor_geometry import accel_excess_mps2
 from orchestration.rig_config import RigConfig
 from recording.imu_pairs import ImuPairs
 from recording.mcap_file import RecordingError, read_recording
-from schemas import ImuAngles, ImuRaw, MocapAngle, PressureMeasured, WireSample
+from schemas import ImuAngles, ImuRaw, MocapAngle, PressureMeasured, WireSample, encode
 from services.fusion.core import FusionCore
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
 
 #: estimators that need the chamber pressures (the PCC model's input)
 NEEDS_PRESSURE = ("rekf", "ekf", "ukf")
@@ -146,3 +151,37 @@ def replay_offline(path: str | Path, rig: RigConfig, estimators: list[str] | Non
         series[n] = (st, np.array(values))
     return ReplayResult(default=settings.estimator, rmse_mocap_deg=rmse, samples=counts,
                         series=series if keep_series else {})
+
+
+def republish(path: str | Path, speed: float, connect: list[str],
+              stop: threading.Event | None = None) -> dict[str, int]:
+    """Put every message of a recording on Zenoh again, at its recorded pace / speed.
+
+    The recording's log times set the pace (the first message goes out at once); the bytes are
+    the messages' MessagePack, exactly as first published. Returns the count per key.
+    """
+    stop = stop or threading.Event()
+    counts: dict[str, int] = {}
+    session = open_session(ZenohSettings(mode="client", connect=connect), stop)
+    if session is None:
+        return counts
+    with session:
+        publishers = {}
+        start_wall = time.monotonic()
+        first_log: int | None = None
+        for r in read_recording(path):
+            if stop.is_set():
+                break
+            first_log = r.log_time_ns if first_log is None else first_log
+            due = start_wall + (r.log_time_ns - first_log) * 1e-9 / speed
+            delay = due - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+            pub = publishers.get(r.key)
+            if pub is None:
+                pub = publishers[r.key] = session.declare_publisher(r.key)
+            pub.put(encode(r.message))
+            counts[r.key] = counts.get(r.key, 0) + 1
+        for pub in publishers.values():
+            pub.undeclare()
+    return counts

@@ -92,7 +92,8 @@ class RecordingWriter:
 
 
 def read_recording(path: str | Path, topics: list[str] | None = None) -> Iterator[Recorded]:
-    """Every message of a softfuse MCAP file in log-time order, decoded and validated.
+    """Every message of a softfuse MCAP file in the order written (received), decoded and
+    validated.
 
     Raises
     ------
@@ -109,7 +110,7 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Iterato
         try:
             reader = make_reader(stream)
             for _schema, channel, record in reader.iter_messages(topics=topics,
-                                                                 log_time_order=True):
+                                                                 log_time_order=False):
                 decoder = decoders.get(channel.topic)
                 if decoder is None:
                     try:

@@ -79,3 +79,17 @@ def test_bench_reports_every_estimator():
     steps = bench_steps(200)
     assert set(steps) == {"rekf", "ekf", "ukf", "filterpy_ekf"}
     assert all(v > 0 for v in steps.values())
+
+
+def test_bode_points_measure_gain_phase_and_the_shrinking_motion():
+    from orchestration.bode import bode, sufficient
+
+    base = load_scenarios()["sine25"]
+    low, high = bode(base, ["rekf", "kf"], (0.2, 2.0))
+    assert low["gain"]["rekf"] == pytest.approx(1.0, abs=0.05)
+    assert abs(low["phase_deg"]["rekf"]) < 5.0
+    assert sufficient(low, "rekf")
+    # the pneumatic lag shrinks the motion as f rises: the same error is a larger part of it
+    assert high["truth_amplitude_deg"] < 0.2 * low["truth_amplitude_deg"]
+    assert not sufficient(high, "rekf")
+    assert low["relative_error"]["rekf"] < low["relative_error"]["kf"]  # the model helps

@@ -23,11 +23,11 @@ ROBOT = "logtest"
 N = 400
 
 
-def _logger(endpoint: str, *args: str) -> subprocess.Popen:
+def _logger(endpoint: str, *args: str, robot: str = ROBOT) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(
         [sys.executable, "-m", "orchestration.cli", "log", "--connect", endpoint,
-         "--robot", ROBOT, *args],
+         "--robot", robot, *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 

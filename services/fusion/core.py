@@ -82,6 +82,8 @@ class FusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     tuning: FilterTuning = msgspec.field(default_factory=FilterTuning)
     rekf: RekfTuning = msgspec.field(default_factory=RekfTuning)
     kinematic: KinematicTuning = msgspec.field(default_factory=KinematicTuning)
+    #: the model the dynamic estimators predict with (table B.1, or ``softfuse sysid``'s fit)
+    joint: JointParameters = NOMINAL
     sensors: dict[str, SensorSettings] = msgspec.field(default_factory=_default_sensors)
     pressure_max_gap_s: float = 0.2
     #: when every angle row has failed its gate for this long, the filter has lost the joint
@@ -114,10 +116,12 @@ class FusionCore:
     """Buffers plus one or more estimators run on the same aligned data."""
 
     settings: FusionSettings = field(default_factory=FusionSettings)
-    joint: JointParameters = NOMINAL
+    joint: JointParameters | None = None  # None: the settings' joint
     estimator_names: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if self.joint is None:
+            self.joint = self.settings.joint
         names = self.estimator_names or [self.settings.estimator]
         self.estimators: dict[str, Estimator] = {}
         for name in names:

@@ -1,0 +1,97 @@
+"""System identification and replay on simulated recordings (sim.recording: eval's world as
+the services would have published it)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import pytest
+from test_integration_processes import _spawn, _stop
+from test_log_command import _logger, _wait_ready
+
+from orchestration.evaluation import evaluate
+from orchestration.replay import replay_offline, republish
+from orchestration.rig_config import RigConfig
+from orchestration.supervisor import wait_for_tcp
+from orchestration.sysid import parameter_file, sysid
+from recording.mcap_file import read_recording
+from schemas import encode
+from services.fusion.core import FusionSettings
+from services.lqg.service import LqgParams
+from services.runtime.config import load_config, load_params
+from sim.recording import record_scenario
+from sim.scenario import default_scenarios_path, load_scenarios
+
+
+@pytest.fixture(scope="module")
+def scenarios(tmp_path_factory):
+    """The benchmark with seed 7 and 30 s runs (5 s for the re-publishing test)."""
+    text = default_scenarios_path().read_text().replace("seed = 1", "seed = 7")
+    path = tmp_path_factory.mktemp("sc") / "seed7.toml"
+    path.write_text(text.replace("duration_s = 60.0", "duration_s = 30.0"))
+    return load_scenarios(path)
+
+
+@pytest.fixture(scope="module")
+def step_recording(scenarios, tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "step25.mcap"
+    counts = record_scenario(scenarios["step25"], path)
+    assert counts["softfuse/trunk/valves/measured"] > 2500
+    return path
+
+
+def test_sysid_recovers_the_truth_scales_of_a_simulated_recording(scenarios, step_recording,
+                                                                  tmp_path):
+    truth = scenarios["step25"].truth
+    joint, report = sysid(step_recording)
+    scales = report["scales_of_prior"]
+    print(f"\nsysid on step25 (30 s, seed 7): {report}")
+    assert scales["stiffness"] == pytest.approx(truth.stiffness_scale, rel=0.05)
+    assert scales["damping"] == pytest.approx(truth.damping_scale, rel=0.05)
+    assert scales["alpha"] == pytest.approx(truth.alpha_scale, rel=0.05)
+    # the set points are recorded at the pressure rate (100 Hz) while the simulated
+    # regulators followed the waveform at 1 kHz: a step is seen up to 10 ms late
+    assert report["inflate_tau_s"] == pytest.approx(truth.inflate_tau_s, rel=0.15)
+    assert report["deflate_tau_s"] == pytest.approx(truth.deflate_tau_s, rel=0.05)
+    assert report["angle_rms_residual_deg"] < 0.2
+    # the parameter file is what the fusion and lqg services load with --config
+    path = tmp_path / "joint.toml"
+    path.write_text(parameter_file(joint, report, str(step_recording)))
+    config = load_config(path)
+    assert load_params(config, FusionSettings, str(path)).joint == joint
+    assert load_params(config, LqgParams, str(path)).joint == joint
+
+
+def test_replay_fast_reproduces_the_offline_evaluation(scenarios, step_recording):
+    replayed = replay_offline(step_recording, RigConfig(), ["rekf", "kf"]).rmse_mocap_deg
+    offline = evaluate(scenarios["step25"], ["rekf", "kf"]).rmse_mocap_deg
+    print(f"\nstep25: replay {replayed}, eval {offline}")
+    for name in ("rekf", "kf"):
+        assert replayed[name] == pytest.approx(offline[name], abs=0.05)
+
+
+def test_replay_republishes_every_message_byte_for_byte(scenarios, endpoint, tmp_path):
+    import msgspec
+
+    short = msgspec.structs.replace(scenarios["sine25"], duration_s=4.0, settle_s=1.0)
+    source = tmp_path / "source.mcap"
+    record_scenario(short, source, robot="replaytest")
+    router = _spawn("router", "--listen", endpoint)
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        copy = tmp_path / "copy.mcap"
+        log = _logger(endpoint, "--record", str(copy), robot="replaytest")
+        _wait_ready(log)
+        time.sleep(1.0)
+        sent = republish(source, 4.0, [endpoint])
+        time.sleep(1.0)
+        log.send_signal(signal.SIGINT)
+        log.communicate(timeout=20)
+    finally:
+        _stop(router)
+    original = [encode(r.message) for r in read_recording(source)]
+    again = [encode(r.message) for r in read_recording(copy)]
+    assert sum(sent.values()) == len(original)
+    assert sorted(again) == sorted(original)
