@@ -92,4 +92,4 @@ def test_bode_points_measure_gain_phase_and_the_shrinking_motion():
     # the pneumatic lag shrinks the motion as f rises: the same error is a larger part of it
     assert high["truth_amplitude_deg"] < 0.2 * low["truth_amplitude_deg"]
     assert not sufficient(high, "rekf")
-    assert low["relative_error"]["rekf"] < low["relative_error"]["kf"]  # the model helps
+    assert low["rmse_deg"]["rekf"] < low["rmse_deg"]["kf"]  # the model helps
