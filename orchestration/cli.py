@@ -138,6 +138,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameter file for the fusion and lqg services (--config FILE)")
     p.add_argument("--json", action="store_true", help="the fit as one JSON object")
 
+    p = sub.add_parser("report", help="the thesis's figures and table 4.1 from a recording "
+                       "or an eval JSON: PNGs and index.html")
+    p.add_argument("source", metavar="FILE.mcap|EVAL.json")
+    p.add_argument("-o", "--output", metavar="DIR", required=True)
+    p.add_argument("--rig", metavar="FILE", help="rig file, to fuse a recording without "
+                   "state/estimate")
+    p.add_argument("--params", metavar="FILE", help="softfuse sysid's parameter file for fig 3.6")
+
     p = sub.add_parser("units", help="write systemd unit files for one host's services")
     p.add_argument("host", metavar="HOST")
     p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
@@ -231,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
                               args.speed, args.connect)
+        if args.command == "report":
+            from orchestration.recording_commands import run_report
+
+            return run_report(args.source, args.output, args.rig, args.params)
         if args.command == "sysid":
             from orchestration.recording_commands import run_sysid
 

@@ -8,6 +8,8 @@ import math
 import sys
 from pathlib import Path
 
+import msgspec
+
 from orchestration.rig_config import load_rig
 from recording.csv_import import CsvLayoutError, import_folder
 from recording.mcap_file import RecordingError, RecordingWriter
@@ -124,4 +126,28 @@ def run_sysid(path: str, output: str | None, as_json: bool) -> int:
           f"{report['pressure_rms_residual_pa']:.0f} Pa RMS")
     if output:
         print(f"wrote {output}")
+    return 0
+
+
+def run_report(source: str, output: str, rig_file: str | None, params_file: str | None) -> int:
+    from orchestration.report import report_eval, report_recording
+
+    rig = load_rig(rig_file)
+    joint = None
+    if params_file:
+        from model.parameters import JointParameters
+        from services.runtime.config import load_config, load_params
+
+        class _JointOnly(msgspec.Struct, kw_only=True):
+            joint: JointParameters
+
+        joint = load_params(load_config(params_file), _JointOnly, params_file).joint
+    try:
+        if source.endswith(".json"):
+            page = report_eval(source, output)
+        else:
+            page = report_recording(source, output, rig, joint)
+    except (RecordingError, OSError, ValueError, KeyError) as exc:
+        return _fail("report", str(exc))
+    print(f"wrote {page}")
     return 0

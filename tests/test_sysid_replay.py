@@ -95,3 +95,37 @@ def test_replay_republishes_every_message_byte_for_byte(scenarios, endpoint, tmp
     again = [encode(r.message) for r in read_recording(copy)]
     assert sum(sent.values()) == len(original)
     assert sorted(again) == sorted(original)
+
+
+def test_report_writes_the_thesis_figures_and_table(step_recording, tmp_path):
+    import json
+    import re
+    import subprocess
+    import sys
+
+    out = tmp_path / "report"
+    run = subprocess.run([sys.executable, "-m", "orchestration.cli", "report",
+                          str(step_recording), "-o", str(out)], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    page = (out / "index.html").read_text()
+    for name in ("fig3_6_model.png", "fig4_3_sensors.png", "fig4_4_estimate.png"):
+        assert (out / name).stat().st_size > 10_000 and name in page
+    rmse = dict(re.findall(r"<tr><td>([^<]+)</td><td>([0-9.]+)</td></tr>", page))
+    assert float(rmse["estimate (rekf)"]) < float(rmse["accel"])
+    # from softfuse eval --json: the table for every scenario
+    eval_json = tmp_path / "eval.json"
+    eval_json.write_text(json.dumps({"scenarios": [
+        {"name": "a", "rmse_deg": {"rekf": 0.1, "accel": 1.2}},
+        {"name": "b", "rmse_deg": {"rekf": 0.2, "accel": 1.1}}]}))
+    run = subprocess.run([sys.executable, "-m", "orchestration.cli", "report", str(eval_json),
+                          "-o", str(tmp_path / "r2")], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "b: RMSE against truth" in (tmp_path / "r2" / "index.html").read_text()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    run = subprocess.run([sys.executable, "-m", "orchestration.cli", "report", str(bad),
+                          "-o", str(tmp_path / "r3")], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 2 and "no 'scenarios'" in run.stderr
