@@ -176,6 +176,12 @@ class Observer:
         err = np.interp(rt[mask], tt, tq) - rq[mask]
         return math.degrees(math.sqrt(float(np.mean(err * err))))
 
+    def decode_errors(self) -> dict[str, dict[str, int]]:
+        """Per service and key: bytes that did not decode (from each service's last Health)."""
+        with self.lock:
+            return {name: dict(h.decode_errors) for name, h in self.health.items()
+                    if h.decode_errors}
+
     def messages(self) -> dict[str, dict[str, int]]:
         """Per key: sent (publishers' Health), received and dropped (the monitor's)."""
         with self.lock:
@@ -293,6 +299,8 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
             "latency_ms": latency,
             "cpu_percent": cpu,
             "messages": table,
+            "decode_errors": observer.decode_errors(),
+            "restarts": {c.name: c.restarts for c in supervisor.children if c.restarts},
             **({"tracking_rmse_deg": tracking} if tracking is not None else {}),
         }))
     else:
