@@ -85,7 +85,10 @@ class Supervisor:
         return out
 
     def _start(self, child: Child) -> None:
-        child.process = subprocess.Popen(child.argv)
+        # a restarted service knows it (services.runtime.calibration_store): it must not
+        # re-measure its rest offsets on a robot that is no longer at rest
+        env = dict(os.environ, SOFTFUSE_RESTARTS=str(child.restarts))
+        child.process = subprocess.Popen(child.argv, env=env)
         child.started_at = time.monotonic()
         child.restart_at = None
         log.info("started %s (pid %d)", child.name, child.process.pid)

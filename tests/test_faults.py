@@ -111,8 +111,9 @@ def test_killing_the_controller_vents_the_valves_within_the_watchdog(endpoint):
 
 
 def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
-    """In a running softfuse sim: SIGKILL of fusion (restarted, estimates resume) and of the
-    router (restarted; every service reconnects without being restarted)."""
+    """In a running softfuse sim: SIGKILL of fusion, of the router, of imu and of wire, one
+    after the other: each is restarted by the supervisor, every other service reconnects by
+    itself, and the estimate stays accurate."""
     port = free_port()
     robot = f"fault{port}"
     hosts = tmp_path / "hosts.toml"
@@ -120,10 +121,10 @@ def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
                      .replace('robot = "trunk"', f'robot = "{robot}"'))
     scenarios = tmp_path / "short.toml"
     scenarios.write_text(default_scenarios_path().read_text()
-                         .replace("duration_s = 60.0", "duration_s = 40.0"))
+                         .replace("duration_s = 60.0", "duration_s = 45.0"))
     sim = subprocess.Popen(
         [sys.executable, "-m", "orchestration.cli", "sim", "--scenarios", str(scenarios),
-         "--hosts", str(hosts), "--duration", "40", "--json"],
+         "--hosts", str(hosts), "--duration", "45", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     arrivals: list[float] = []
     lock = threading.Lock()
@@ -155,19 +156,20 @@ def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
             sub = session.declare_subscriber(keys.full_key(robot, keys.STATE_ESTIMATE),
                                              on_estimate)
             assert wait_until(lambda: len(arrivals) > 300, 40.0)
-            # the fusion dies
-            os.kill(pid_of(f"run fusion --robot {robot}"), signal.SIGKILL)
-            killed = time.monotonic()
-            time.sleep(0.2)
-            assert wait_until(lambda: gap_after(killed + 0.2) < float("inf"), 10.0)
-            fusion_s = gap_after(killed + 0.2) + 0.2
-            # the router dies: the supervisor restarts it, the services reconnect
-            time.sleep(3.0)
-            os.kill(pid_of(f"router --listen {endpoint}"), signal.SIGKILL)
-            killed = time.monotonic()
-            time.sleep(0.3)
-            assert wait_until(lambda: gap_after(killed + 0.3) < float("inf"), 20.0)
-            router_s = gap_after(killed + 0.3) + 0.3
+            resumed: dict[str, float] = {}
+            targets = [("fusion", f"run fusion --robot {robot}"),
+                       ("router", f"router --listen {endpoint}"),
+                       ("imu", f"run imu --robot {robot}"),
+                       ("wire", f"run wire --robot {robot}")]
+            for name, pattern in targets:
+                os.kill(pid_of(pattern), signal.SIGKILL)
+                killed = time.monotonic()
+                time.sleep(0.3)
+                assert wait_until(lambda k=killed: gap_after(k + 0.3) < float("inf"), 20.0), name
+                # the first estimate after the dead process's last one: the fusion keeps
+                # estimating from the other sensors while imu or wire are down
+                resumed[name] = gap_after(killed + 0.3) + 0.3
+                time.sleep(3.0)
             sub.undeclare()
         out, err = sim.communicate(timeout=120)
     finally:
@@ -175,8 +177,12 @@ def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
             sim.kill()
     assert sim.returncode == 0, err[-3000:]
     result = json.loads(out.strip().splitlines()[-1])
-    print(f"\nfusion SIGKILL -> estimates again after {fusion_s:.2f} s; router SIGKILL -> "
-          f"estimates again after {router_s:.2f} s; restarts {result['restarts']}")
-    assert fusion_s <= 2.0 + 0.5  # the supervisor's first back-off is 0.5 s
-    assert result["restarts"] == {"fusion": 1, "router": 1}  # nothing else went down
-    assert router_s <= 10.0
+    print(f"\nSIGKILL -> estimates flowing again after {resumed} s; restarts "
+          f"{result['restarts']}; RMSE over the run {result['rmse_deg']}")
+    assert resumed["fusion"] <= 2.0 + 0.5  # the supervisor's first back-off is 0.5 s
+    assert resumed["router"] <= 10.0
+    # nothing but what was killed went down, and each came back once
+    assert result["restarts"] == {"fusion": 1, "router": 1, "imu": 1, "wire": 1}
+    # the restarted imu and wire took their rest calibration along instead of re-zeroing on
+    # a bent robot: the estimate stays accurate over the whole run
+    assert result["rmse_deg"]["rekf"] < 0.5

@@ -62,6 +62,7 @@ class ImuAngleTracker:
         motion_rps: float = 0.05, zero_accel: bool = True,
     ) -> None:
         self.zero_accel = zero_accel
+        self.restored = False
         self.rest_angle_rad = 0.0
         self.calibration_s = calibration_s
         self.motion_rps = motion_rps
@@ -79,6 +80,18 @@ class ImuAngleTracker:
         self.calibrated = calibration_s <= 0.0
         self.theta_gyro_rad = 0.0
 
+    def offsets(self) -> dict[str, float]:
+        """What the rest window measured (to keep across a restart)."""
+        return {"accel_offset_rad": self.accel_offset_rad, "gyro_bias_rps": self.gyro_bias_rps}
+
+    def restore(self, offsets: dict[str, float]) -> None:
+        """Take offsets measured before (a restarted service): no rest window; the integrated
+        gyro angle starts from the accelerometer's."""
+        self.accel_offset_rad = float(offsets["accel_offset_rad"])
+        self.gyro_bias_rps = float(offsets["gyro_bias_rps"])
+        self.calibrated = True
+        self.restored = True
+
     def update(
         self, t_s: float, accel_base: Vec3, gyro_base: Vec3, accel_tip: Vec3, gyro_tip: Vec3
     ) -> ImuAngleSample:
@@ -86,8 +99,9 @@ class ImuAngleTracker:
         raw_rate = gyro_relative_rate_rps(gyro_base, gyro_tip, self.base, self.tip)
         if self._t0 is None:
             self._t0 = t_s
-            if not self.zero_accel:
-                self.theta_gyro_rad = raw_angle  # the joint starts where the mounting says
+            if not self.zero_accel or self.restored:
+                # the joint starts where the accelerometers say
+                self.theta_gyro_rad = raw_angle - self.accel_offset_rad
         if not self.calibrated:
             if self._n >= 10 and abs(raw_rate - self.gyro_bias_rps) > self.motion_rps:
                 self.calibrated = True  # the joint moved: keep the offsets measured at rest

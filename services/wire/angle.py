@@ -22,6 +22,14 @@ class WireAngleTracker:
         self._t0: float | None = None
         self._raw: list[float] = []
 
+    def offsets(self) -> dict[str, float]:
+        return {"offset_rad": self.offset_rad}
+
+    def restore(self, offsets: dict[str, float]) -> None:
+        """Take the zero measured before (a restarted service): no rest window."""
+        self.offset_rad = float(offsets["offset_rad"])
+        self.calibrated = True
+
     def update(self, t_s: float, l1_m: float, l2_m: float) -> float:
         raw = wire_angle_rad(l1_m, l2_m, self.radial_distance_m)
         if self._t0 is None:

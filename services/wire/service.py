@@ -11,6 +11,7 @@ from drivers.buses import open_spi
 from drivers.errors import DeviceError
 from schemas import WireSample, keys
 from services.runtime import Service, now_ns, run_service
+from services.runtime.calibration_store import CalibrationStore
 from services.wire.angle import WireAngleTracker
 from sim.devices.rigs import EmulationParams, emulated_world
 
@@ -23,6 +24,7 @@ class WireParams(EmulationParams, kw_only=True, forbid_unknown_fields=True):
     stroke_m: float = 0.5  # wire length at full scale (code 2^31)
     radial_distance_m: float = 0.025  # d_r of eq 3.8
     data_rate_sps: float = 1200.0  # two mux restarts per sample must fit in 1 / rate_hz
+    calibration_dir: str = ""  # where the rest calibration is kept for restarts ("" = tmp)
     calibration_s: float = 2.0
 
 
@@ -44,6 +46,11 @@ class WireService(Service):
             spi, name = open_spi(params.bus), params.bus
         self.adc = Ads1263(spi, name)
         self.tracker = WireAngleTracker(params.radial_distance_m, params.calibration_s)
+        self.store = CalibrationStore(node.robot, "wire", params.calibration_dir)
+        saved = self.store.for_restart()
+        if saved is not None:
+            self.tracker.restore(saved)
+        self.saved = saved is not None or self.tracker.calibrated
         self.sample = node.publisher(keys.WIRE_SAMPLE, WireSample)
 
     def run(self) -> None:
@@ -59,6 +66,9 @@ class WireService(Service):
                 continue
             l1, l2 = self.adc.ratio(c1) * p.stroke_m, self.adc.ratio(c2) * p.stroke_m
             theta = self.tracker.update(t_ns * 1e-9, l1, l2)
+            if self.tracker.calibrated and not self.saved:  # measured at rest: keep it
+                self.store.save(self.tracker.offsets())
+                self.saved = True
             self.sample.put(WireSample(t_ns=t_ns, l1_m=l1, l2_m=l2, theta_wire_rad=theta,
                                        raw_codes=(c1, c2)))
 
