@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "state/estimate")
     p.add_argument("--params", metavar="FILE", help="softfuse sysid's parameter file for fig 3.6")
 
+    p = sub.add_parser("acl", help="write Zenoh access control and credentials for a robot")
+    p.add_argument("directory", metavar="DIR")
+
     p = sub.add_parser("units", help="write systemd unit files for one host's services")
     p.add_argument("host", metavar="HOST")
     p.add_argument("--hosts", metavar="FILE", help="hosts file (default: the packaged one)")
@@ -239,6 +242,12 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
                               args.speed, args.connect)
+        if args.command == "acl":
+            from orchestration.acl import write_acl
+
+            for path in write_acl(args.directory):
+                print(f"wrote {path}")
+            return 0
         if args.command == "report":
             from orchestration.recording_commands import run_report
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import zenoh
 
-from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
+from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ConfigError, ZenohSettings
 from services.runtime.session import zenoh_config
 
 log = logging.getLogger("softfuse.router")
@@ -26,6 +26,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to connect to")
     p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
+    p.add_argument("--credentials", metavar="FILE",
+                   help="accept only sessions with these user:password lines (zenoh usrpwd)")
+    p.add_argument("--access-control", metavar="FILE",
+                   help="zenoh access control (JSON5), e.g. from `softfuse acl`")
+    p.add_argument("--user", help="the router's own identity toward other routers")
+    p.add_argument("--password-file", metavar="FILE")
     return p
 
 
@@ -37,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
         listen=args.listen or [DEFAULT_ROUTER_ENDPOINT],
         connect=args.connect,
         multicast_scouting=args.multicast_scouting,
+        credentials_file=args.credentials or "",
+        access_control_file=args.access_control or "",
+        user=args.user or "",
+        password_file=args.password_file or "",
     )
     stop = threading.Event()
 
@@ -47,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(s, on_signal)
     try:
         session = zenoh.open(zenoh_config(settings))
+    except ConfigError as exc:
+        print(f"softfuse router: configuration error: {exc}", file=sys.stderr)
+        return 2
     except zenoh.ZError as exc:
         print(f"softfuse router: cannot listen on {settings.listen}: {exc}", file=sys.stderr)
         return 1

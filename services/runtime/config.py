@@ -49,6 +49,14 @@ class ZenohSettings(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     listen: list[str] = []
     connect: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
     multicast_scouting: bool = False
+    #: user-password authentication (zenoh usrpwd): this session's identity, and the file that
+    #: holds its password (first line; never on a command line)
+    user: str = ""
+    password_file: str = ""
+    #: a router's side: the credentials it accepts (``user:password`` lines) and its access
+    #: control (a JSON5 file with zenoh's ``access_control`` object; orchestration.acl)
+    credentials_file: str = ""
+    access_control_file: str = ""
 
 
 class ServiceConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):

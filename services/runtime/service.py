@@ -77,6 +77,8 @@ def argument_parser(cls: type[Service]) -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="set a service parameter, e.g. --set rate_hz=50 (TOML value)",
     )
+    parser.add_argument("--user", help="Zenoh user-password identity (with --password-file)")
+    parser.add_argument("--password-file", metavar="FILE", help="the identity's password")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -95,6 +97,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         overrides["zenoh.connect"] = args.connect
     if args.scouting is not None:
         overrides["zenoh.multicast_scouting"] = args.scouting
+    if args.user:
+        overrides["zenoh.user"] = args.user
+    if args.password_file:
+        overrides["zenoh.password_file"] = args.password_file
     for text in args.set:
         key, value = parse_assignment(text)
         overrides[f"params.{key}"] = value
@@ -127,7 +133,11 @@ def run_service(cls: type[Service], argv: list[str] | None = None) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = open_session(config.zenoh, stop)
+        try:
+            session = open_session(config.zenoh, stop)
+        except ConfigError as exc:
+            print(f"softfuse {cls.NAME}: configuration error: {exc}", file=sys.stderr)
+            return 2
         if session is None:  # stopped while waiting for a router
             return 0
         with session:

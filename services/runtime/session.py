@@ -5,15 +5,26 @@ from __future__ import annotations
 import json
 import logging
 import threading
+from pathlib import Path
 
 import zenoh
 
-from services.runtime.config import ZenohSettings
+from services.runtime.config import ConfigError, ZenohSettings
 
 log = logging.getLogger("softfuse")
 
 #: how long one client attempt waits for a router before ``open_session`` tries again
 CLIENT_ATTEMPT_TIMEOUT_MS = 500
+
+
+def _read_secret(path: str, field: str) -> str:
+    if not path:
+        raise ConfigError("zenoh", field, "a user needs a password file")
+    try:
+        return Path(path).read_text().splitlines()[0].strip()
+    except (OSError, IndexError) as exc:
+        problem = exc.strerror if isinstance(exc, OSError) else "empty"
+        raise ConfigError("zenoh", field, f"cannot read {path}: {problem}") from None
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -23,6 +34,22 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    if settings.user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.user))
+        conf.insert_json5("transport/auth/usrpwd/password",
+                          json.dumps(_read_secret(settings.password_file, "password_file")))
+    if settings.credentials_file:
+        _read_secret(settings.credentials_file, "credentials_file")  # a clear error if missing
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                          json.dumps(str(settings.credentials_file)))
+    if settings.access_control_file:
+        try:
+            text = Path(settings.access_control_file).read_text()
+        except OSError as exc:
+            raise ConfigError("zenoh", "access_control_file",
+                              f"cannot read {settings.access_control_file}: {exc.strerror}"
+                              ) from None
+        conf.insert_json5("access_control", text)
     if settings.mode == "client":
         # a client fails at once without a router (DESIGN.md pitfalls); wait a little per
         # attempt, and let open_session retry so that a stop request is seen in between
