@@ -157,6 +157,10 @@ class ValveService(Service):
                 if measured is not None:
                     self.measured.put(PressureMeasured(t_ns=now_ns() + self.offset_ns,
                                                        pressure_pa=measured))
+                if self.safety.state != last_state:
+                    # one line per change, with the wall-clock time: the record of what the
+                    # valves did even when nobody could hear their status
+                    log.info("state %s (%s)", self.safety.state.value, self.safety.reason)
                 if self.safety.state != last_state or now >= next_status:
                     last_state = self.safety.state
                     next_status = now + 1.0

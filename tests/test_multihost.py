@@ -1,0 +1,240 @@
+"""Four hosts as Linux network namespaces (pi-high, pi-low, mocap, laptop) on one bridge, each
+running its services from a hosts file with ``softfuse up``; the closed loop runs across them.
+Then the link to pi-low is cut (ip link down) 20 times: the valves vent on their watchdog, and
+control resumes by itself when the link returns.
+
+Needs root and iproute2 (CI runs as root); skipped with the reason where namespaces cannot be
+made."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import wait_until
+from schemas import SchemaError, SimTruth, StateEstimate, ValveState, ValveStatus, decode, keys
+from services.runtime.config import ZenohSettings
+from services.runtime.session import open_session
+
+TAG = f"sf{os.getpid() % 10000}"
+HOSTS = {"pi-high": 2, "pi-low": 3, "mocap": 4, "laptop": 5}
+SUBNET = "10.77.{}.{}"
+ROBOT = "lab"
+LINK_TRIALS = 20
+WATCHDOG_MS = 100.0
+
+
+def _ip(*args: str, ns: str | None = None) -> subprocess.CompletedProcess:
+    cmd = (["ip", "netns", "exec", ns] if ns else []) + ["ip", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, check=False)
+
+
+def _must(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 0, result.stderr
+
+
+class Lab:
+    """The namespaces, a bridge in the root namespace, a veth pair per host."""
+
+    def __init__(self) -> None:
+        self.octet = os.getpid() % 200 + 20
+        self.bridge = f"{TAG}br"
+        self.ns = {h: f"{TAG}-{h}" for h in HOSTS}
+        self.veth = {h: f"{TAG}v{i}" for h, i in HOSTS.items()}
+
+    def addr(self, host: str) -> str:
+        return SUBNET.format(self.octet, HOSTS[host])
+
+    def up(self) -> None:
+        _must(_ip("link", "add", self.bridge, "type", "bridge"))
+        _must(_ip("addr", "add", f"{SUBNET.format(self.octet, 1)}/24", "dev", self.bridge))
+        _must(_ip("link", "set", self.bridge, "up"))
+        for host, ns in self.ns.items():
+            _must(subprocess.run(["ip", "netns", "add", ns], capture_output=True, text=True))
+            peer = f"{self.veth[host]}p"
+            _must(_ip("link", "add", self.veth[host], "type", "veth", "peer", "name", peer))
+            _must(_ip("link", "set", peer, "netns", ns))
+            _must(_ip("link", "set", self.veth[host], "master", self.bridge))
+            _must(_ip("link", "set", self.veth[host], "up"))
+            _must(_ip("addr", "add", f"{self.addr(host)}/24", "dev", peer, ns=ns))
+            _must(_ip("link", "set", peer, "up", ns=ns))
+            _must(_ip("link", "set", "lo", "up", ns=ns))
+
+    def down(self) -> None:
+        for ns in self.ns.values():
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
+        _ip("link", "del", self.bridge)
+
+
+@pytest.fixture(scope="module")
+def lab():
+    probe = subprocess.run(["ip", "netns", "add", f"{TAG}-probe"], capture_output=True,
+                           text=True, check=False) if _has_ip() else None
+    if probe is None or probe.returncode != 0:
+        reason = "iproute2 is not installed" if probe is None else probe.stderr.strip()
+        pytest.skip(f"network namespaces cannot be made here ({reason}; needs root)")
+    subprocess.run(["ip", "netns", "del", f"{TAG}-probe"], capture_output=True, check=False)
+    lab = Lab()
+    try:
+        lab.up()
+        yield lab
+    finally:
+        lab.down()
+
+
+def _has_ip() -> bool:
+    return any((Path(d) / "ip").exists() for d in os.environ.get("PATH", "").split(":")
+               + ["/usr/sbin", "/sbin"])
+
+
+def _hosts_file(lab: Lab, path: Path, start_epoch_s: float) -> None:
+    router = f"tcp/{lab.addr('pi-high')}:7447"
+    common = f'scenario = "lqg_slow", start_epoch_s = {start_epoch_s!r}'
+    path.write_text(f"""
+robot = "{ROBOT}"
+
+[hosts.pi-high]
+router = ["{router}"]
+services = ["imu", "wire", "fusion", "lqg"]
+zenoh = {{ mode = "client", connect = ["{router}"] }}
+params.imu = {{ {common} }}
+params.wire = {{ {common} }}
+params.lqg = {{ {common} }}
+
+[hosts.pi-low]
+services = ["valves", "plant"]
+zenoh = {{ mode = "client", connect = ["{router}"] }}
+params.plant = {{ scenario = "lqg_slow", setpoints = "valves" }}
+
+[hosts.mocap]
+services = ["mocap"]
+zenoh = {{ mode = "client", connect = ["{router}"] }}
+params.mocap = {{ {common} }}
+
+[hosts.laptop]
+services = ["monitor"]
+zenoh = {{ mode = "client", connect = ["{router}"] }}
+params.monitor = {{ report_s = 0.0 }}
+""")
+
+
+_LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) valves INFO state (\w+)")
+
+
+def _valve_events(log_path: Path) -> list[tuple[float, str]]:
+    """(wall time [s], state) of every state change the valve service logged."""
+    out = []
+    for line in log_path.read_text(errors="replace").splitlines():
+        m = _LOG_TIME.match(line)
+        if m:
+            t = datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+            out.append((t, m.group(2)))
+    return out
+
+
+def test_the_loop_across_four_hosts_and_a_cut_link(lab, tmp_path):
+    hosts = tmp_path / "hosts.toml"
+    _hosts_file(lab, hosts, time.time() + 8.0)
+    procs: dict[str, subprocess.Popen] = {}
+    logs: dict[str, Path] = {}
+    statuses: list[ValveStatus] = []
+    estimates: list[tuple[float, float]] = []
+    truth: list[tuple[float, float]] = []
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        except SchemaError:
+            return
+        with lock:
+            if isinstance(m, ValveStatus):
+                statuses.append(m)
+            elif isinstance(m, StateEstimate):
+                estimates.append((m.t_ns * 1e-9, m.theta_rad))
+            elif isinstance(m, SimTruth):
+                truth.append((m.t_ns * 1e-9, m.theta_rad))
+
+    try:
+        for host in ("pi-high", "pi-low", "mocap", "laptop"):
+            logs[host] = tmp_path / f"{host}.log"
+            procs[host] = subprocess.Popen(
+                ["ip", "netns", "exec", lab.ns[host], sys.executable, "-m", "orchestration.cli",
+                 "up", host, "--hosts", str(hosts)],
+                stdout=logs[host].open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+            if host == "pi-high":
+                time.sleep(1.5)
+        endpoint = f"tcp/{lab.addr('pi-high')}:7447"
+        with open_session(ZenohSettings(mode="client", connect=[endpoint]), threading.Event()) \
+                as session:
+            sub = session.declare_subscriber(keys.all_keys(ROBOT), on_sample)
+
+            def armed_after(t_ns: int) -> ValveStatus | None:
+                with lock:
+                    return next((s for s in statuses if s.t_ns >= t_ns
+                                 and s.state == ValveState.ARMED and s.output_pa[2] > 0), None)
+
+            # the closed loop across the hosts: valves armed by lqg, estimates tracking truth
+            assert wait_until(lambda: armed_after(0) is not None, 40.0), _tails(logs)
+            time.sleep(8.0)
+            with lock:
+                est, tru = list(estimates), list(truth)
+            assert len(est) > 300 and len(tru) > 300
+            import numpy as np
+
+            tt, tq = np.array(tru).T
+            et, eq = np.array([e for e in est if tt[0] <= e[0] <= tt[-1]]).T
+            err_deg = float(np.degrees(np.sqrt(np.mean((eq - np.interp(et, tt, tq)) ** 2))))
+            # the link between pi-high and pi-low cut and restored, LINK_TRIALS times
+            vents_ms, resumes_s = [], []
+            for _ in range(LINK_TRIALS):
+                cut = time.time()
+                _must(_ip("link", "set", lab.veth["pi-low"], "down"))
+                time.sleep(1.0)
+                _must(_ip("link", "set", lab.veth["pi-low"], "up"))
+                restored_ns = time.time_ns()
+                assert wait_until(lambda r=restored_ns: armed_after(r) is not None, 15.0), \
+                    _tails(logs)
+                resumes_s.append((armed_after(restored_ns).t_ns - restored_ns) * 1e-9)
+                vent = next((t for t, state in _valve_events(logs["pi-low"])
+                             if t >= cut - 0.005 and state == "vented"), None)
+                assert vent is not None, _tails(logs)
+                vents_ms.append((vent - cut) * 1e3)
+                time.sleep(0.5)
+            sub.undeclare()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+    print(f"\nfour hosts: estimate vs truth {err_deg:.3f} deg RMS over 8 s of closed loop; "
+          f"link pi-high <-> pi-low cut {LINK_TRIALS} times: vented after max "
+          f"{max(vents_ms):.1f} ms (median {sorted(vents_ms)[LINK_TRIALS // 2]:.1f} ms); "
+          f"control back after max {max(resumes_s):.2f} s "
+          f"(median {sorted(resumes_s)[LINK_TRIALS // 2]:.2f} s)")
+    assert err_deg < 1.0
+    assert max(vents_ms) <= WATCHDOG_MS + 50.0
+    assert max(resumes_s) <= 2.0
+    for host, p in procs.items():
+        assert p.returncode in (0, -signal.SIGTERM), (host, p.returncode, _tails(logs))
+        text = logs[host].read_text(errors="replace")
+        assert "Traceback" not in text, (host, text[-2000:])
+
+
+def _tails(logs: dict[str, Path]) -> str:
+    return "\n".join(f"--- {h}\n" + p.read_text(errors="replace")[-1500:]
+                     for h, p in logs.items() if p.exists())
