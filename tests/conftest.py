@@ -39,6 +39,17 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     return False
 
 
+@pytest.fixture(scope="session")
+def seed7_scenarios(tmp_path_factory):
+    """The benchmark with seed 7 (a realisation no tuning saw) and 30 s runs."""
+    from sim.scenario import default_scenarios_path, load_scenarios
+
+    text = default_scenarios_path().read_text().replace("seed = 1", "seed = 7")
+    path = tmp_path_factory.mktemp("sc") / "seed7_30s.toml"
+    path.write_text(text.replace("duration_s = 60.0", "duration_s = 30.0"))
+    return load_scenarios(path)
+
+
 class FakeTime:
     """A clock that moves only when someone sleeps or a test sets ``now``."""
 

@@ -23,7 +23,6 @@ from services.lqg.design import (
     linearize,
 )
 from sim.plant import Plant, PneumaticLag
-from sim.scenario import load_scenarios
 
 DT = 0.01
 DEFAULT = LqgSettings()
@@ -168,16 +167,6 @@ def test_anti_windup_freezes_the_integral_while_saturated():
     controller.step(0.201, 0.0, 0.2, 0.0)
     assert not controller.saturated
     assert controller.integral_rad_s == pytest.approx(frozen + 0.01 * 0.001)
-
-
-@pytest.fixture(scope="module")
-def seed7_scenarios(tmp_path_factory):
-    from sim.scenario import default_scenarios_path
-
-    text = default_scenarios_path().read_text().replace("seed = 1", "seed = 7")
-    path = tmp_path_factory.mktemp("sc") / "seed7.toml"
-    path.write_text(text.replace("duration_s = 60.0", "duration_s = 30.0"))
-    return load_scenarios(path)
 
 
 def test_closed_loop_tracks_the_benchmark_references_on_the_estimate(seed7_scenarios):

@@ -22,16 +22,12 @@ from services.fusion.core import FusionSettings
 from services.lqg.service import LqgParams
 from services.runtime.config import load_config, load_params
 from sim.recording import record_scenario
-from sim.scenario import default_scenarios_path, load_scenarios
 
 
 @pytest.fixture(scope="module")
-def scenarios(tmp_path_factory):
-    """The benchmark with seed 7 and 30 s runs (5 s for the re-publishing test)."""
-    text = default_scenarios_path().read_text().replace("seed = 1", "seed = 7")
-    path = tmp_path_factory.mktemp("sc") / "seed7.toml"
-    path.write_text(text.replace("duration_s = 60.0", "duration_s = 30.0"))
-    return load_scenarios(path)
+def scenarios(seed7_scenarios):
+    """The benchmark with seed 7 and 30 s runs (cut to 4 s for the re-publishing test)."""
+    return seed7_scenarios
 
 
 @pytest.fixture(scope="module")
