@@ -148,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("acl", help="write Zenoh access control and credentials for a robot")
     p.add_argument("directory", metavar="DIR")
+    p.add_argument("--tls", action="store_true",
+                   help="also a private CA and a certificate per identity (mutual TLS)")
+    p.add_argument("--router-name", action="append", metavar="NAME",
+                   help="a name the router is reached by (default localhost); repeatable")
+    p.add_argument("--router-ip", action="append", metavar="ADDR",
+                   help="an address the router is reached at (default 127.0.0.1); repeatable")
 
     p = sub.add_parser("units", help="write systemd unit files for one host's services")
     p.add_argument("host", metavar="HOST")
@@ -243,9 +249,14 @@ def main(argv: list[str] | None = None) -> int:
             return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
                               args.speed, args.connect)
         if args.command == "acl":
-            from orchestration.acl import write_acl
+            from orchestration.acl import write_acl, write_certificates
 
-            for path in write_acl(args.directory):
+            paths = write_acl(args.directory)
+            if args.tls:
+                paths += write_certificates(args.directory,
+                                            tuple(args.router_name or ["localhost"]),
+                                            tuple(args.router_ip or ["127.0.0.1"]))
+            for path in paths:
                 print(f"wrote {path}")
             return 0
         if args.command == "report":

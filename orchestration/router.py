@@ -32,6 +32,8 @@ def parser() -> argparse.ArgumentParser:
                    help="zenoh access control (JSON5), e.g. from `softfuse acl`")
     p.add_argument("--user", help="the router's own identity toward other routers")
     p.add_argument("--password-file", metavar="FILE")
+    p.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"),
+                   help="mutual TLS on tls/ endpoints: the CA, the router's certificate and key")
     return p
 
 
@@ -47,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         access_control_file=args.access_control or "",
         user=args.user or "",
         password_file=args.password_file or "",
+        **(dict(zip(("tls_ca", "tls_certificate", "tls_private_key"), args.tls, strict=True))
+           if args.tls else {}),
     )
     stop = threading.Event()
 

@@ -3,6 +3,7 @@ estop; the laptop may only subscribe; a session without credentials is not let i
 
 from __future__ import annotations
 
+import shutil
 import threading
 import time
 
@@ -12,7 +13,7 @@ from test_integration_processes import _spawn, _stop
 
 from conftest import wait_until
 from model.parameters import PSI_TO_PA
-from orchestration.acl import write_acl
+from orchestration.acl import write_acl, write_certificates
 from orchestration.supervisor import wait_for_tcp
 from schemas import (
     EStop,
@@ -30,18 +31,45 @@ from services.runtime.session import open_session, zenoh_config
 ROBOT = "acltest"
 
 
-def _session(endpoint: str, user: str, secrets_dir) -> zenoh.Session:  # noqa: ANN001
-    return open_session(ZenohSettings(mode="client", connect=[endpoint], user=user,
-                                      password_file=str(secrets_dir / f"{user}.password")))
+def _identity(mode: str, name: str, d) -> dict:  # noqa: ANN001
+    if mode == "usrpwd":
+        return {"user": name, "password_file": str(d / f"{name}.password")}
+    return {"tls_ca": str(d / "ca.pem"), "tls_certificate": str(d / f"{name}.pem"),
+            "tls_private_key": str(d / f"{name}.key")}
 
 
-def test_only_the_authorised_identities_reach_the_valves(endpoint, tmp_path):
+def _flags(mode: str, name: str, d) -> list[str]:  # noqa: ANN001
+    i = _identity(mode, name, d)
+    if mode == "usrpwd":
+        return ["--user", i["user"], "--password-file", i["password_file"]]
+    return ["--tls", i["tls_ca"], i["tls_certificate"], i["tls_private_key"]]
+
+
+@pytest.mark.parametrize("mode", ["usrpwd", "tls"])
+def test_only_the_authorised_identities_reach_the_valves(mode, tmp_path):
+    """Over user-password identities, and over mutual TLS with certificate common names."""
+    from conftest import free_port
+
+    port = free_port()
+    endpoint = f"{'tcp' if mode == 'usrpwd' else 'tls'}/127.0.0.1:{port}"
     secrets_dir = tmp_path / "acl"
     write_acl(secrets_dir)
-    router = _spawn("router", "--listen", endpoint,
-                    "--credentials", str(secrets_dir / "credentials.txt"),
-                    "--access-control", str(secrets_dir / "access_control.json5"))
+    if mode == "tls":
+        if shutil.which("openssl") is None:
+            pytest.skip("the openssl command is not installed")
+        write_certificates(secrets_dir)
+        router = _spawn("router", "--listen", endpoint, *_flags(mode, "router", secrets_dir),
+                        "--access-control", str(secrets_dir / "access_control_tls.json5"))
+    else:
+        router = _spawn("router", "--listen", endpoint,
+                        "--credentials", str(secrets_dir / "credentials.txt"),
+                        "--access-control", str(secrets_dir / "access_control.json5"))
     procs = [router]
+
+    def _session(name: str) -> zenoh.Session:
+        return open_session(ZenohSettings(mode="client", connect=[endpoint],
+                                          **_identity(mode, name, secrets_dir)))
+
     statuses: list[ValveStatus] = []
     lock = threading.Lock()
 
@@ -63,16 +91,13 @@ def test_only_the_authorised_identities_reach_the_valves(endpoint, tmp_path):
             time.sleep(0.01)
 
     try:
-        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        assert wait_for_tcp(f"tcp/127.0.0.1:{port}", 10.0, threading.Event())
         valves = _spawn("run", "valves", "--robot", ROBOT, "--mode", "client", "--connect",
-                        endpoint, "--user", "valves", "--password-file",
-                        str(secrets_dir / "valves.password"))
+                        endpoint, *_flags(mode, "valves", secrets_dir))
         procs.append(valves)
         command_key = keys.full_key(ROBOT, keys.VALVES_COMMAND)
-        with _session(endpoint, "laptop", secrets_dir) as laptop, \
-                _session(endpoint, "fusion", secrets_dir) as fusion, \
-                _session(endpoint, "lqg", secrets_dir) as lqg, \
-                _session(endpoint, "operator", secrets_dir) as operator:
+        with _session("laptop") as laptop, _session("fusion") as fusion, \
+                _session("lqg") as lqg, _session("operator") as operator:
             sub = laptop.declare_subscriber(keys.full_key(ROBOT, keys.VALVES_STATUS), on_status)
             assert wait_until(lambda: latest() is not None, 15.0)  # the laptop may subscribe
             # neither the laptop nor another service may command the valves
@@ -94,7 +119,7 @@ def test_only_the_authorised_identities_reach_the_valves(endpoint, tmp_path):
                              operator="alice", reason="test")))
             assert wait_until(lambda: latest().state == ValveState.ESTOP, 3.0)
             sub.undeclare()
-        # a session without credentials is not let in at all
+        # a session without credentials (or without a certificate of this CA) is not let in
         with pytest.raises(zenoh.ZError):
             zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=[endpoint])))
     finally:

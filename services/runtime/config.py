@@ -57,6 +57,11 @@ class ZenohSettings(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     #: control (a JSON5 file with zenoh's ``access_control`` object; orchestration.acl)
     credentials_file: str = ""
     access_control_file: str = ""
+    #: TLS with mutual authentication (``tls/`` endpoints): the CA that signs every identity,
+    #: and this process's certificate and key (its common name is its identity)
+    tls_ca: str = ""
+    tls_certificate: str = ""
+    tls_private_key: str = ""
 
 
 class ServiceConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):

@@ -79,6 +79,8 @@ def argument_parser(cls: type[Service]) -> argparse.ArgumentParser:
     )
     parser.add_argument("--user", help="Zenoh user-password identity (with --password-file)")
     parser.add_argument("--password-file", metavar="FILE", help="the identity's password")
+    parser.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"),
+                        help="mutual TLS: the CA, this process's certificate and key (PEM)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -101,6 +103,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         overrides["zenoh.user"] = args.user
     if args.password_file:
         overrides["zenoh.password_file"] = args.password_file
+    if args.tls:
+        for key, value in zip(("tls_ca", "tls_certificate", "tls_private_key"), args.tls,
+                              strict=True):
+            overrides[f"zenoh.{key}"] = value
     for text in args.set:
         key, value = parse_assignment(text)
         overrides[f"params.{key}"] = value

@@ -50,6 +50,19 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
                               f"cannot read {settings.access_control_file}: {exc.strerror}"
                               ) from None
         conf.insert_json5("access_control", text)
+    if settings.tls_ca:
+        for field in ("tls_ca", "tls_certificate", "tls_private_key"):
+            path = getattr(settings, field)
+            if not path or not Path(path).is_file():
+                raise ConfigError("zenoh", field, f"expected a PEM file, got {path!r}")
+        tls = {"root_ca_certificate": settings.tls_ca, "enable_mtls": True,
+               "listen_certificate": settings.tls_certificate,
+               "listen_private_key": settings.tls_private_key,
+               "connect_certificate": settings.tls_certificate,
+               "connect_private_key": settings.tls_private_key,
+               "verify_name_on_connect": True}
+        for key, value in tls.items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     if settings.mode == "client":
         # a client fails at once without a router (DESIGN.md pitfalls); wait a little per
         # attempt, and let open_session retry so that a stop request is seen in between
