@@ -84,7 +84,7 @@ def test_killing_the_controller_vents_the_valves_within_the_watchdog(endpoint):
             feeder.start()
             try:
                 for _ in range(TRIALS):
-                    lqg = _spawn("run", "lqg", *common, "--set", "reference=\"subscribe\"")
+                    lqg = _spawn("run", "lqg", *common)  # the default: follow control/reference
                     assert wait_until(lambda: (s := statuses.latest()) is not None
                                       and s.state == ValveState.ARMED
                                       and s.output_pa[2] > 5 * PSI_TO_PA, 20.0)

@@ -60,7 +60,7 @@ def test_lqg_commands_on_fresh_estimates_and_holds_on_stale_or_uncertain(endpoin
         assert wait_for_tcp(endpoint, 10.0, threading.Event())
         # the experiment started 10 s ago: past rest_s, the angle reference is running
         lqg = _spawn("run", "lqg", "--robot", ROBOT, "--mode", "client", "--connect", endpoint,
-                     "--set", "scenario=\"lqg_slow\"",
+                     "--set", "scenario=\"lqg_slow\"", "--set", "reference=\"scenario\"",
                      "--set", f"start_epoch_s={time.time() - 10.0}")
         procs.append(lqg)
         got = Collector()

@@ -110,7 +110,7 @@ services = ["imu", "wire", "fusion", "lqg"]
 zenoh = {{ mode = "client", connect = ["{router}"] }}
 params.imu = {{ {common} }}
 params.wire = {{ {common} }}
-params.lqg = {{ {common} }}
+params.lqg = {{ {common}, reference = "scenario" }}
 
 [hosts.pi-low]
 services = ["valves", "plant"]

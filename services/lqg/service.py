@@ -1,8 +1,9 @@
 """The lqg service: control/reference in, valves/command out (thesis 3.6).
 
-The reference comes from a scenario of the benchmark file (``reference = "scenario"``, the
-default: this service generates it and publishes it on control/reference) or from whoever
-publishes control/reference (``reference = "subscribe"``). Per mode:
+The reference comes from whoever publishes control/reference (``reference = "subscribe"``, the
+default: on a robot nothing moves until an operator's tool asks), or from a scenario of the
+benchmark file (``reference = "scenario"``: this service generates it and publishes it on
+control/reference; ``softfuse sim`` runs it so). Per mode:
 
 * ``pressure`` (open loop, thesis 4.2-4.3): the reference's pressures go straight to the valves;
 * ``angle`` (closed loop, 4.4): the gain-scheduled LQR of services.lqg.control on the newest
@@ -37,7 +38,7 @@ log = logging.getLogger("softfuse")
 
 
 class LqgParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
-    reference: Literal["scenario", "subscribe"] = "scenario"
+    reference: Literal["scenario", "subscribe"] = "subscribe"
     scenario: str = "lqg_slow"  # with reference = "scenario": which one
     scenarios_file: str = ""
     start_epoch_s: float = 0.0  # the experiment's t = 0 on the wall clock (0: when started)
