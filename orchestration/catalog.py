@@ -17,7 +17,8 @@ SERVICES: dict[str, str] = {
 }
 
 #: softfuse commands that are not services, named so the error can say so
-COMMANDS = ("log", "sim", "eval", "replay", "import", "calibrate", "sysid")
+COMMANDS = ("log", "sim", "eval", "replay", "import", "calibrate", "sysid", "report",
+            "reference", "estop", "acl")
 
 
 class UnknownService(LookupError):

@@ -146,6 +146,24 @@ def build_parser() -> argparse.ArgumentParser:
                    "state/estimate")
     p.add_argument("--params", metavar="FILE", help="softfuse sysid's parameter file for fig 3.6")
 
+    for name, text in (("reference", "ask the controller for an angle or chamber pressures"),
+                       ("estop", "engage (or --rearm) the valves' emergency stop")):
+        q = sub.add_parser(name, help=text)
+        q.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="the robot's router (default tcp/127.0.0.1:7447)")
+        q.add_argument("--robot", default="trunk", help="robot name (default trunk)")
+        q.add_argument("--user", help="Zenoh user-password identity (with --password-file)")
+        q.add_argument("--password-file", metavar="FILE")
+        q.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"), help="mutual TLS")
+        if name == "reference":
+            q.add_argument("--angle-deg", type=float, metavar="DEG", help="closed loop: q_ref")
+            q.add_argument("--pressure-psi", type=float, nargs=3, metavar=("P1", "P2", "P3"),
+                           help="open loop: chamber pressures")
+            q.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+        else:
+            q.add_argument("--rearm", action="store_true", help="leave the emergency stop")
+            q.add_argument("--reason", default="", help="why (logged by the valves)")
+
     p = sub.add_parser("acl", help="write Zenoh access control and credentials for a robot")
     p.add_argument("directory", metavar="DIR")
     p.add_argument("--tls", action="store_true",
@@ -248,6 +266,20 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
                               args.speed, args.connect)
+        if args.command in ("reference", "estop"):
+            from orchestration import operator_commands as ops
+
+            identity: dict[str, str] = {}
+            if args.user:
+                identity.update(user=args.user, password_file=args.password_file or "")
+            if args.tls:
+                identity.update(zip(("tls_ca", "tls_certificate", "tls_private_key"),
+                                    args.tls, strict=True))
+            connect = args.connect or ["tcp/127.0.0.1:7447"]
+            if args.command == "reference":
+                return ops.run_reference(connect, args.robot, args.angle_deg, args.pressure_psi,
+                                         args.duration, identity)
+            return ops.run_estop(connect, args.robot, args.rearm, args.reason, identity)
         if args.command == "acl":
             from orchestration.acl import write_acl, write_certificates
 
