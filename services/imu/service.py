@@ -17,7 +17,7 @@ from drivers.errors import DeviceError
 from schemas import ImuAngles, ImuRaw, keys
 from services.imu.angles import ImuAngleSettings, MountSettings
 from services.runtime import Service, now_ns, run_service
-from services.runtime.calibration_store import CalibrationStore
+from services.runtime.calibration_store import KeptCalibration
 from sim.devices.rigs import EmulationParams, emulated_world
 
 log = logging.getLogger("softfuse")
@@ -57,11 +57,7 @@ class ImuService(Service):
         self.tracker = ImuAngleSettings(
             calibration_s=params.calibration_s, zero_accel=params.zero_accel,
             base_mount=params.base_mount, tip_mount=params.tip_mount).tracker()
-        self.store = CalibrationStore(node.robot, "imu", params.calibration_dir)
-        saved = self.store.for_restart()
-        if saved is not None:
-            self.tracker.restore(saved)
-        self.saved = saved is not None or self.tracker.calibrated
+        self.kept = KeptCalibration(self.tracker, node.robot, "imu", params.calibration_dir)
         self.raw = {
             "base": node.publisher(keys.imu_raw("base"), ImuRaw),
             "tip": node.publisher(keys.imu_raw("tip"), ImuRaw),
@@ -90,9 +86,7 @@ class ImuService(Service):
                                           gyro_rps=frame.gyro_rps))
             a = self.tracker.update(t_ns * 1e-9, base.accel_mps2, base.gyro_rps,
                                     tip.accel_mps2, tip.gyro_rps)
-            if a.calibrated and not self.saved:  # measured at rest: keep it for a restart
-                self.store.save(self.tracker.offsets())
-                self.saved = True
+            self.kept.after_update()  # measured at rest: keep it for a restart
             self.angles.put(ImuAngles(
                 t_ns=t_ns, theta_accel_rad=a.theta_accel_rad, theta_gyro_rad=a.theta_gyro_rad,
                 omega_gyro_rps=a.omega_gyro_rps, accel_norm_base_mps2=a.accel_norm_base_mps2,

@@ -59,3 +59,23 @@ class CalibrationStore:
             log.warning("restarted: using the rest calibration saved %.0f s ago in %s", age,
                         self.path)
         return values
+
+
+class KeptCalibration:
+    """A tracker's rest calibration kept across restarts: restored at start when this process
+    is a restart, saved once the tracker has measured it. The tracker has ``calibrated``,
+    ``offsets()`` and ``restore(offsets)`` (the imu and wire angle trackers)."""
+
+    def __init__(self, tracker, robot: str, service: str, directory: str = "") -> None:  # noqa: ANN001
+        self.tracker = tracker
+        self.store = CalibrationStore(robot, service, directory)
+        saved = self.store.for_restart()
+        if saved is not None:
+            tracker.restore(saved)
+        self.saved = saved is not None or tracker.calibrated
+
+    def after_update(self) -> None:
+        """Call after each sample: saves the offsets the first time they are measured."""
+        if self.tracker.calibrated and not self.saved:
+            self.store.save(self.tracker.offsets())
+            self.saved = True

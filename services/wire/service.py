@@ -11,7 +11,7 @@ from drivers.buses import open_spi
 from drivers.errors import DeviceError
 from schemas import WireSample, keys
 from services.runtime import Service, now_ns, run_service
-from services.runtime.calibration_store import CalibrationStore
+from services.runtime.calibration_store import KeptCalibration
 from services.wire.angle import WireAngleTracker
 from sim.devices.rigs import EmulationParams, emulated_world
 
@@ -46,11 +46,7 @@ class WireService(Service):
             spi, name = open_spi(params.bus), params.bus
         self.adc = Ads1263(spi, name)
         self.tracker = WireAngleTracker(params.radial_distance_m, params.calibration_s)
-        self.store = CalibrationStore(node.robot, "wire", params.calibration_dir)
-        saved = self.store.for_restart()
-        if saved is not None:
-            self.tracker.restore(saved)
-        self.saved = saved is not None or self.tracker.calibrated
+        self.kept = KeptCalibration(self.tracker, node.robot, "wire", params.calibration_dir)
         self.sample = node.publisher(keys.WIRE_SAMPLE, WireSample)
 
     def run(self) -> None:
@@ -66,9 +62,7 @@ class WireService(Service):
                 continue
             l1, l2 = self.adc.ratio(c1) * p.stroke_m, self.adc.ratio(c2) * p.stroke_m
             theta = self.tracker.update(t_ns * 1e-9, l1, l2)
-            if self.tracker.calibrated and not self.saved:  # measured at rest: keep it
-                self.store.save(self.tracker.offsets())
-                self.saved = True
+            self.kept.after_update()  # measured at rest: keep it for a restart
             self.sample.put(WireSample(t_ns=t_ns, l1_m=l1, l2_m=l2, theta_wire_rad=theta,
                                        raw_codes=(c1, c2)))
 
