@@ -15,6 +15,7 @@ from orchestration.catalog import (
     service_description,
     service_main,
 )
+from services.runtime.service import add_identity_arguments, identity_from_args
 
 DESCRIPTION = """\
 softfuse: bending estimation (REKF over IMUs and draw-wire sensors) and LQG control of a
@@ -152,9 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help="the robot's router (default tcp/127.0.0.1:7447)")
         q.add_argument("--robot", default="trunk", help="robot name (default trunk)")
-        q.add_argument("--user", help="Zenoh user-password identity (with --password-file)")
-        q.add_argument("--password-file", metavar="FILE")
-        q.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"), help="mutual TLS")
+        add_identity_arguments(q)
         if name == "reference":
             q.add_argument("--angle-deg", type=float, metavar="DEG", help="closed loop: q_ref")
             q.add_argument("--pressure-psi", type=float, nargs=3, metavar=("P1", "P2", "P3"),
@@ -269,12 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("reference", "estop"):
             from orchestration import operator_commands as ops
 
-            identity: dict[str, str] = {}
-            if args.user:
-                identity.update(user=args.user, password_file=args.password_file or "")
-            if args.tls:
-                identity.update(zip(("tls_ca", "tls_certificate", "tls_private_key"),
-                                    args.tls, strict=True))
+            identity = identity_from_args(args)
             connect = args.connect or ["tcp/127.0.0.1:7447"]
             if args.command == "reference":
                 return ops.run_reference(connect, args.robot, args.angle_deg, args.pressure_psi,

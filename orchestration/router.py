@@ -12,6 +12,7 @@ from typing import Any
 import zenoh
 
 from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ConfigError, ZenohSettings
+from services.runtime.service import add_identity_arguments, identity_from_args
 from services.runtime.session import zenoh_config
 
 log = logging.getLogger("softfuse.router")
@@ -30,10 +31,7 @@ def parser() -> argparse.ArgumentParser:
                    help="accept only sessions with these user:password lines (zenoh usrpwd)")
     p.add_argument("--access-control", metavar="FILE",
                    help="zenoh access control (JSON5), e.g. from `softfuse acl`")
-    p.add_argument("--user", help="the router's own identity toward other routers")
-    p.add_argument("--password-file", metavar="FILE")
-    p.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"),
-                   help="mutual TLS on tls/ endpoints: the CA, the router's certificate and key")
+    add_identity_arguments(p)  # the router's own: its certificate for tls/ endpoints
     return p
 
 
@@ -47,10 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         multicast_scouting=args.multicast_scouting,
         credentials_file=args.credentials or "",
         access_control_file=args.access_control or "",
-        user=args.user or "",
-        password_file=args.password_file or "",
-        **(dict(zip(("tls_ca", "tls_certificate", "tls_private_key"), args.tls, strict=True))
-           if args.tls else {}),
+        **identity_from_args(args),
     )
     stop = threading.Event()
 

@@ -77,12 +77,34 @@ def argument_parser(cls: type[Service]) -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="set a service parameter, e.g. --set rate_hz=50 (TOML value)",
     )
+    add_identity_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+#: ZenohSettings fields that ``--tls CA CERT KEY`` sets, in that order
+TLS_FIELDS = ("tls_ca", "tls_certificate", "tls_private_key")
+
+
+def add_identity_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--user``, ``--password-file`` and ``--tls``: how a session proves who it is to a
+    router that enforces access control (services, the router, the operator commands)."""
     parser.add_argument("--user", help="Zenoh user-password identity (with --password-file)")
     parser.add_argument("--password-file", metavar="FILE", help="the identity's password")
     parser.add_argument("--tls", nargs=3, metavar=("CA", "CERT", "KEY"),
                         help="mutual TLS: the CA, this process's certificate and key (PEM)")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    return parser
+
+
+def identity_from_args(args: argparse.Namespace) -> dict[str, str]:
+    """The ZenohSettings fields the identity flags gave (none given: empty)."""
+    out: dict[str, str] = {}
+    if args.user:
+        out["user"] = args.user
+    if args.password_file:
+        out["password_file"] = args.password_file
+    if args.tls:
+        out.update(zip(TLS_FIELDS, args.tls, strict=True))
+    return out
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -99,14 +121,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         overrides["zenoh.connect"] = args.connect
     if args.scouting is not None:
         overrides["zenoh.multicast_scouting"] = args.scouting
-    if args.user:
-        overrides["zenoh.user"] = args.user
-    if args.password_file:
-        overrides["zenoh.password_file"] = args.password_file
-    if args.tls:
-        for key, value in zip(("tls_ca", "tls_certificate", "tls_private_key"), args.tls,
-                              strict=True):
-            overrides[f"zenoh.{key}"] = value
+    for key, value in identity_from_args(args).items():
+        overrides[f"zenoh.{key}"] = value
     for text in args.set:
         key, value = parse_assignment(text)
         overrides[f"params.{key}"] = value
