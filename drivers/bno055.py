@@ -103,6 +103,7 @@ class Bno055:
         self.sleep = sleep
         self.clock = clock
         self.rejected = 0
+        self._reset_deadline = -math.inf  # set by begin_reset
         self.read_errors = 0
         self._last_good: ImuFrame | None = None
 
@@ -133,10 +134,19 @@ class Bno055:
 
     def reset(self) -> None:
         """System reset, then poll CHIP_ID through the chip's silent period."""
+        self.begin_reset()
+        self.finish_reset()
+
+    def begin_reset(self) -> None:
+        """Trigger a system reset; ``finish_reset`` waits for the chip to come back. Two chips
+        on one bus reset together wait out their ~650 ms silent periods at once."""
         self._write(SYS_TRIGGER, 0x20)
-        deadline = self.clock() + self.reset_timeout_s
+        self._reset_deadline = self.clock() + self.reset_timeout_s
+
+    def finish_reset(self) -> None:
+        """Poll CHIP_ID until the chip answers after ``begin_reset``."""
         last = "no answer"
-        while self.clock() < deadline:
+        while self.clock() < self._reset_deadline:
             self.sleep(0.01)
             try:
                 chip = self.bus.read_i2c_block_data(self.address, CHIP_ID, 1)[0]
@@ -155,8 +165,10 @@ class Bno055:
 
     def configure(self, mode: int = MODE_ACCGYRO) -> None:
         """Probe, reset, select page 0, SI units (m/s^2, rad/s) and ``mode``."""
-        self.probe()
-        self.reset()
+        configure_all([self], mode)
+
+    def setup(self, mode: int = MODE_ACCGYRO) -> None:
+        """After a reset: page 0, normal power, SI units (m/s^2, rad/s), then ``mode``."""
         self.set_mode(MODE_CONFIG)
         self._write(PAGE_ID, 0)
         self._write(PWR_MODE, 0x00)
@@ -194,3 +206,17 @@ class Bno055:
             if jump > self.max_jump_mps2:
                 return False
         return True
+
+
+def configure_all(imus: list[Bno055], mode: int = MODE_ACCGYRO) -> None:
+    """Probe, reset and set up several chips, their resets overlapping (one ~650 ms wait for
+    all of them, not one each: a restarted imu service is back sooner)."""
+    for imu in imus:
+        imu.probe()
+    for imu in imus:
+        imu.begin_reset()
+    for imu in imus:
+        imu.finish_reset()
+    for imu in imus:
+        imu.setup(mode)
+

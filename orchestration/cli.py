@@ -186,7 +186,7 @@ def _up(host: str, hosts_file: str | None) -> int:
     deployment, source = load_deployment(hosts_file)
     spec = host_spec(deployment, host, source)
     supervisor = supervisor_for(host_processes(deployment, host, spec),
-                                spec.router[0] if spec.router else None)
+                                spec.router[0] if spec.router else None, spec.restart)
 
     def on_signal(_signum: int, _frame: Any) -> None:
         supervisor.stop.set()

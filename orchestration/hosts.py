@@ -11,6 +11,7 @@ from typing import Any
 import msgspec
 
 from orchestration.catalog import SERVICES, UnknownService
+from orchestration.supervisor import RestartPolicy
 from services.runtime.config import ConfigError, ZenohSettings, convert_config
 
 
@@ -21,6 +22,7 @@ class HostSpec(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     router: list[str] = []  # listen endpoints of a router this host runs (empty: none)
     zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)
     params: dict[str, dict[str, Any]] = {}  # service name -> parameter overrides
+    restart: RestartPolicy = msgspec.field(default_factory=RestartPolicy)  # crash restarts
 
 
 class Deployment(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):

@@ -226,7 +226,7 @@ def run_sim(duration_s: float, as_json: bool, hosts_file: str | None = None,
         params.setdefault(name, {})["start_epoch_s"] = start_epoch_s
     spec = msgspec.structs.replace(spec, params=params)
     supervisor = supervisor_for(host_processes(deployment, "sim", spec),
-                                spec.router[0] if spec.router else None)
+                                spec.router[0] if spec.router else None, spec.restart)
 
     def on_signal(_signum: int, _frame: Any) -> None:
         supervisor.stop.set()

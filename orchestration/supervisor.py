@@ -1,13 +1,15 @@
 """Supervise a host's service processes: start, restart with backoff on a crash, stop all.
 
 A child that exits with code 2 (a configuration error) is not restarted: it would only fail
-again. Any other exit is a crash and restarts after a backoff that doubles from 0.5 s to 10 s
-and resets once the child has run for 10 s.
+again. Any other exit is a crash and restarts after a backoff that doubles from 0.2 s to 10 s
+and resets once the child has run for 10 s (``RestartPolicy``; a host's ``[hosts.X.restart]``
+table in hosts.toml changes it).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import subprocess
@@ -15,12 +17,29 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import msgspec
+
 log = logging.getLogger("softfuse.supervisor")
 
 CONFIG_ERROR_EXIT = 2
-BACKOFF_START_S = 0.5
-BACKOFF_MAX_S = 10.0
-HEALTHY_AFTER_S = 10.0
+BACKOFF_START_S = 0.2
+
+
+class RestartPolicy(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """How soon a crashed child is started again."""
+
+    backoff_start_s: float = BACKOFF_START_S  # the first restart waits this long
+    backoff_max_s: float = 10.0  # each crash in a row doubles the wait, up to this
+    healthy_after_s: float = 10.0  # a child that has run this long starts again from the first
+
+    def __post_init__(self) -> None:
+        for name in ("backoff_start_s", "backoff_max_s", "healthy_after_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        if self.backoff_max_s < self.backoff_start_s:
+            raise ValueError(f"backoff_max_s must be at least backoff_start_s "
+                             f"({self.backoff_start_s}), got {self.backoff_max_s}")
 
 
 @dataclass
@@ -61,11 +80,17 @@ class Supervisor:
         Started in order.
     router_endpoint : str or None
         If the first child is a router: wait for this endpoint before starting the others.
+    policy : RestartPolicy
+        The restart backoff.
     """
 
-    def __init__(self, children: list[Child], router_endpoint: str | None = None) -> None:
+    def __init__(self, children: list[Child], router_endpoint: str | None = None,
+                 policy: RestartPolicy | None = None) -> None:
         self.children = children
         self.router_endpoint = router_endpoint
+        self.policy = policy or RestartPolicy()
+        for child in children:
+            child.backoff_s = self.policy.backoff_start_s
         self.stop = threading.Event()
         self.router_up = False
 
@@ -110,8 +135,8 @@ class Supervisor:
                 continue
             code = child.process.poll()
             if code is None:
-                if now - child.started_at > HEALTHY_AFTER_S:
-                    child.backoff_s = BACKOFF_START_S
+                if now - child.started_at > self.policy.healthy_after_s:
+                    child.backoff_s = self.policy.backoff_start_s
                 continue
             if child.restart_at is None:
                 child.exit_codes.append(code)
@@ -123,7 +148,7 @@ class Supervisor:
                 log.warning(
                     "%s exited with %d; restarting in %.1f s", child.name, code, child.backoff_s
                 )
-                child.backoff_s = min(child.backoff_s * 2.0, BACKOFF_MAX_S)
+                child.backoff_s = min(child.backoff_s * 2.0, self.policy.backoff_max_s)
             elif now >= child.restart_at:
                 child.restarts += 1
                 self._start(child)
@@ -133,7 +158,7 @@ class Supervisor:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         try:
             self.start_all()
-            while not self.stop.wait(0.1):
+            while not self.stop.wait(0.05):
                 self.poll()
                 if deadline is not None and time.monotonic() >= deadline:
                     break
@@ -159,7 +184,8 @@ class Supervisor:
 
 
 def supervisor_for(
-    processes: list[tuple[str, list[str]]], router_endpoint: str | None
+    processes: list[tuple[str, list[str]]], router_endpoint: str | None,
+    policy: RestartPolicy | None = None,
 ) -> Supervisor:
     """A supervisor over ``processes`` (orchestration.hosts.host_processes)."""
-    return Supervisor([Child(name, argv) for name, argv in processes], router_endpoint)
+    return Supervisor([Child(name, argv) for name, argv in processes], router_endpoint, policy)

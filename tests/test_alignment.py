@@ -128,6 +128,23 @@ def test_stamps_newest_sample_used():
     assert result.t_newest_sample_s == pytest.approx(0.512)
 
 
+def test_an_estimate_with_no_new_sample_keeps_the_age_of_the_last_one():
+    core = _core()
+    for k in range(100):
+        tiny = 1e-6 * (k % 7)
+        core.add_imu(k * 0.01 + 0.001, 0.1 + tiny, 0.1, tiny)
+        core.add_wire(k * 0.01 + 0.002, 0.1 + tiny)
+        core.add_pressure(k * 0.01, (0.0, 0.0, 0.0))
+    core.tick(0.5)
+    core.tick(0.98)  # the last samples bracketing a tick
+    used = core.tick(0.99)["ekf"].t_newest_sample_s
+    # every channel quiet for 2 s: predictions only, and they say how old their data is
+    quiet = core.tick(3.0)["ekf"]
+    assert not any(r.status == "fused" for r in quiet.rows.values())
+    assert quiet.t_newest_sample_s == used
+    assert 0.98 < used <= 1.0
+
+
 def test_a_frozen_channel_is_rejected_within_its_window():
     core = _core()
     status = {}

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from conftest import FakeTime
-from drivers.bno055 import MODE_ACCGYRO, Bno055
+from drivers.bno055 import MODE_ACCGYRO, Bno055, configure_all
 from drivers.errors import DeviceError, DeviceNotFound
 from sim.devices.bno055 import Bno055Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
@@ -30,6 +30,19 @@ def test_configure_survives_the_reset_silence_and_reads_si_units():
     frame = imu.read()
     assert frame.accel_mps2 == pytest.approx((0.125, -4.5, 8.75), abs=0.0100001)  # 1 LSB
     assert frame.gyro_rps == pytest.approx((0.5, -1.25, 0.0111), abs=1 / 900)
+
+
+def test_two_chips_on_one_bus_wait_out_their_resets_together():
+    t = FakeTime()
+    bus = EmulatedSMBus()
+    emus = {a: Bno055Emulator(clock=t.clock) for a in (0x28, 0x29)}
+    for address, emu in emus.items():
+        bus.attach(address, emu)
+    imus = [Bno055(bus, "/dev/i2c-3", a, sleep=t.sleep, clock=t.clock) for a in emus]
+    configure_all(imus)
+    assert all(emu.mode == MODE_ACCGYRO for emu in emus.values())
+    # one silent period (~650 ms) for both, not one after the other (> 1.3 s)
+    assert 0.65 <= t.now < 1.0, t.now
 
 
 def test_data_reads_zero_in_config_mode():

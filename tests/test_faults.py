@@ -1,6 +1,7 @@
-"""Faults, each with its measured figure: the controller killed (the valves vent on their
-watchdog), the fusion killed under the supervisor (restarted, estimates resume), the router
-killed (restarted, every service reconnects by itself)."""
+"""Faults, each with its measured figure over repeated trials: the controller killed (the
+valves vent on their watchdog), the fusion, an imu or the wire service killed under the
+supervisor (restarted, their output resumes), the router killed (restarted, every service
+reconnects by itself)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import sys
 import threading
 import time
 
+import pytest
 import zenoh
 from test_integration_processes import _spawn, _stop
 
@@ -22,7 +24,6 @@ from orchestration.supervisor import wait_for_tcp
 from schemas import (
     Reference,
     ReferenceMode,
-    SchemaError,
     ValveState,
     ValveStatus,
     decode,
@@ -110,38 +111,51 @@ def test_killing_the_controller_vents_the_valves_within_the_watchdog(endpoint):
     assert max(vent_ms) <= WATCHDOG_MS + 50.0
 
 
-def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
-    """In a running softfuse sim: SIGKILL of fusion, of the router, of imu and of wire, one
-    after the other: each is restarted by the supervisor, every other service reconnects by
-    itself, and the estimate stays accurate."""
+KILL_ROUNDS = 20  # SIGKILLs of each of fusion, imu and wire
+ROUTER_KILLS = 3
+HEALTHY_AFTER_S = 2.0  # the test host's restart policy: every kill meets the first backoff
+
+
+@pytest.mark.timeout(480)  # 63 kills in a 230 s run
+def test_fusion_imu_wire_and_router_killed_under_the_supervisor_recover(tmp_path):
+    """In a running softfuse sim: SIGKILL of fusion, imu and wire in turn, 20 times each, then
+    of the router 3 times. Each is restarted by the supervisor and its output flows again
+    within 2 s; the estimate never stops while imu or wire is down; every other service
+    reconnects by itself (nothing else restarts); the estimate stays accurate over the run."""
     port = free_port()
     robot = f"fault{port}"
     hosts = tmp_path / "hosts.toml"
     hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
-                     .replace('robot = "trunk"', f'robot = "{robot}"'))
-    scenarios = tmp_path / "short.toml"
+                     .replace('robot = "trunk"', f'robot = "{robot}"')
+                     + f"\n[hosts.sim.restart]\nhealthy_after_s = {HEALTHY_AFTER_S}\n")
+    duration_s = 230.0
+    scenarios = tmp_path / "long.toml"
     scenarios.write_text(default_scenarios_path().read_text()
-                         .replace("duration_s = 60.0", "duration_s = 45.0"))
+                         .replace("duration_s = 60.0", f"duration_s = {duration_s}"))
     sim = subprocess.Popen(
         [sys.executable, "-m", "orchestration.cli", "sim", "--scenarios", str(scenarios),
-         "--hosts", str(hosts), "--duration", "45", "--json"],
+         "--hosts", str(hosts), "--duration", str(duration_s), "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    arrivals: list[float] = []
+    arrivals: dict[str, list[float]] = {"fusion": [], "imu": [], "wire": []}
     lock = threading.Lock()
+    source_of = {keys.full_key(robot, keys.STATE_ESTIMATE): "fusion",
+                 keys.full_key(robot, keys.IMU_ANGLES): "imu",
+                 keys.full_key(robot, keys.WIRE_SAMPLE): "wire"}
 
-    def on_estimate(sample: zenoh.Sample) -> None:
-        try:
-            decode(str(sample.key_expr), sample.payload.to_bytes())
-        except SchemaError:
-            return
-        with lock:
-            arrivals.append(time.monotonic())
+    def arrival_of(source: str):  # noqa: ANN202 - a zenoh callback
+        def on_sample(_sample: zenoh.Sample) -> None:  # light: the machine is busy enough
+            with lock:
+                arrivals[source].append(time.monotonic())
+        return on_sample
 
-    def gap_after(t0: float) -> float:
-        """Seconds from t0 to the first estimate after the longest silence that follows."""
+    def first_after(source: str, t0: float) -> float | None:
         with lock:
-            later = [t for t in arrivals if t >= t0]
-        return later[0] - t0 if later else float("inf")
+            return next((t for t in arrivals[source] if t > t0), None)
+
+    def longest_gap(source: str, t0: float, t1: float) -> float:
+        with lock:
+            ts = [t0] + [t for t in arrivals[source] if t0 <= t <= t1] + [t1]
+        return max(b - a for a, b in zip(ts, ts[1:], strict=False))
 
     def pid_of(pattern: str) -> int:
         out = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
@@ -149,40 +163,57 @@ def test_fusion_and_router_killed_under_the_supervisor_recover(tmp_path):
         assert len(pids) == 1, (pattern, pids)
         return pids[0]
 
+    resumed: dict[str, list[float]] = {"fusion": [], "imu": [], "wire": [], "router": []}
+    estimate_gaps: list[float] = []
+    endpoint = f"tcp/127.0.0.1:{port}"
     try:
-        endpoint = f"tcp/127.0.0.1:{port}"
         with open_session(ZenohSettings(mode="client", connect=[endpoint]),
                           threading.Event()) as session:
-            sub = session.declare_subscriber(keys.full_key(robot, keys.STATE_ESTIMATE),
-                                             on_estimate)
-            assert wait_until(lambda: len(arrivals) > 300, 40.0)
-            resumed: dict[str, float] = {}
-            targets = [("fusion", f"run fusion --robot {robot}"),
-                       ("router", f"router --listen {endpoint}"),
-                       ("imu", f"run imu --robot {robot}"),
-                       ("wire", f"run wire --robot {robot}")]
-            for name, pattern in targets:
-                os.kill(pid_of(pattern), signal.SIGKILL)
+            subs = [session.declare_subscriber(key, arrival_of(source))
+                    for key, source in source_of.items()]
+            assert wait_until(lambda: len(arrivals["fusion"]) > 300, 40.0)
+            # fusion, imu, wire in turn: each process runs > HEALTHY_AFTER_S between its kills
+            for _ in range(KILL_ROUNDS):
+                for name in ("fusion", "imu", "wire"):
+                    os.kill(pid_of(f"run {name} --robot {robot}"), signal.SIGKILL)
+                    killed = time.monotonic()
+                    # what the dead process published in its last moments is on the wire for
+                    # a few ms at most; the restart waits 0.5 s: 50 ms cannot confuse them
+                    assert wait_until(lambda n=name, k=killed: first_after(n, k + 0.05)
+                                      is not None, 20.0), name
+                    back = first_after(name, killed + 0.05)
+                    resumed[name].append(back - killed)
+                    if name != "fusion":  # the fusion carries on from the other sensors
+                        estimate_gaps.append(longest_gap("fusion", killed, back))
+                    time.sleep(1.0)
+            for _ in range(ROUTER_KILLS):
+                os.kill(pid_of(f"router --listen {endpoint}"), signal.SIGKILL)
                 killed = time.monotonic()
-                time.sleep(0.3)
-                assert wait_until(lambda k=killed: gap_after(k + 0.3) < float("inf"), 20.0), name
-                # the first estimate after the dead process's last one: the fusion keeps
-                # estimating from the other sensors while imu or wire are down
-                resumed[name] = gap_after(killed + 0.3) + 0.3
-                time.sleep(3.0)
-            sub.undeclare()
-        out, err = sim.communicate(timeout=120)
+                assert wait_until(lambda k=killed: first_after("fusion", k + 0.05) is not None,
+                                  20.0)
+                resumed["router"].append(first_after("fusion", killed + 0.05) - killed)
+                time.sleep(HEALTHY_AFTER_S + 0.5)
+            for sub in subs:
+                sub.undeclare()
+        out, err = sim.communicate(timeout=duration_s + 120)
     finally:
         if sim.poll() is None:
             sim.kill()
     assert sim.returncode == 0, err[-3000:]
     result = json.loads(out.strip().splitlines()[-1])
-    print(f"\nSIGKILL -> estimates flowing again after {resumed} s; restarts "
-          f"{result['restarts']}; RMSE over the run {result['rmse_deg']}")
-    assert resumed["fusion"] <= 2.0 + 0.5  # the supervisor's first back-off is 0.5 s
-    assert resumed["router"] <= 10.0
-    # nothing but what was killed went down, and each came back once
-    assert result["restarts"] == {"fusion": 1, "router": 1, "imu": 1, "wire": 1}
+    summary = {name: f"max {max(v):.2f} s, median {sorted(v)[len(v) // 2]:.2f} s over {len(v)}"
+               for name, v in resumed.items()}
+    print(f"\nSIGKILL -> flowing again: {summary}; longest estimate gap while imu or wire "
+          f"was down {max(estimate_gaps) * 1e3:.0f} ms; restarts {result['restarts']}; "
+          f"RMSE over the run {result['rmse_deg']}")
+    for name in ("fusion", "imu", "wire"):
+        assert len(resumed[name]) == KILL_ROUNDS
+        assert max(resumed[name]) <= 2.0, (name, resumed[name])
+    assert max(estimate_gaps) <= 0.25, estimate_gaps  # 100 Hz estimates, never a real stop
+    assert max(resumed["router"]) <= 2.0, resumed["router"]
+    # nothing but what was killed went down, and each came back once per kill
+    assert result["restarts"] == {"fusion": KILL_ROUNDS, "imu": KILL_ROUNDS,
+                                  "wire": KILL_ROUNDS, "router": ROUTER_KILLS}
     # the restarted imu and wire took their rest calibration along instead of re-zeroing on
     # a bent robot: the estimate stays accurate over the whole run
     assert result["rmse_deg"]["rekf"] < 0.5

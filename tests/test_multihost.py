@@ -1,8 +1,8 @@
 """Four hosts as Linux network namespaces (pi-high, pi-low, mocap, laptop) on one bridge, each
 running its services from a hosts file with ``softfuse up``; the closed loop runs across them.
 Then the link to pi-low is cut (ip link down) 20 times: the valves vent on their watchdog, and
-control resumes by itself when the link returns (not always within the issue's 2 s: see the
-last assertions).
+control resumes by itself within the issue's 2 s of the link returning (measured by the
+valve service's own log, like the vents; the issue asks both over at least 20 trials).
 
 Needs root and iproute2 (CI runs as root); skipped with the reason where namespaces cannot be
 made."""
@@ -32,6 +32,9 @@ HOSTS = {"pi-high": 2, "pi-low": 3, "mocap": 4, "laptop": 5}
 SUBNET = "10.77.{}.{}"
 ROBOT = "lab"
 LINK_TRIALS = 20
+#: how long each cut lasts, in turn: short ones (TCP alone would recover) and long ones (TCP's
+#: retransmission back-off would hold the link for seconds after it returns)
+CUT_S = (0.5, 1.0, 2.0, 4.0)
 WATCHDOG_MS = 100.0
 
 
@@ -180,13 +183,14 @@ def test_the_loop_across_four_hosts_and_a_cut_link(lab, tmp_path):
                 as session:
             sub = session.declare_subscriber(keys.all_keys(ROBOT), on_sample)
 
-            def armed_after(t_ns: int) -> ValveStatus | None:
+            def armed_after(t_ns: int, driving: bool = False) -> ValveStatus | None:
                 with lock:
                     return next((s for s in statuses if s.t_ns >= t_ns
-                                 and s.state == ValveState.ARMED and s.output_pa[2] > 0), None)
+                                 and s.state == ValveState.ARMED
+                                 and (not driving or s.output_pa[2] > 0)), None)
 
             # the closed loop across the hosts: valves armed by lqg, estimates tracking truth
-            assert wait_until(lambda: armed_after(0) is not None, 40.0), _tails(logs)
+            assert wait_until(lambda: armed_after(0, driving=True) is not None, 40.0), _tails(logs)
             time.sleep(8.0)
             with lock:
                 est, tru = list(estimates), list(truth)
@@ -198,19 +202,26 @@ def test_the_loop_across_four_hosts_and_a_cut_link(lab, tmp_path):
             err_deg = float(np.degrees(np.sqrt(np.mean((eq - np.interp(et, tt, tq)) ** 2))))
             # the link between pi-high and pi-low cut and restored, LINK_TRIALS times
             vents_ms, resumes_s = [], []
-            for _ in range(LINK_TRIALS):
+            for trial in range(LINK_TRIALS):
                 cut = time.time()
                 _must(_ip("link", "set", lab.veth["pi-low"], "down"))
-                time.sleep(1.0)
+                time.sleep(CUT_S[trial % len(CUT_S)])
                 _must(_ip("link", "set", lab.veth["pi-low"], "up"))
-                restored_ns = time.time_ns()
-                assert wait_until(lambda r=restored_ns: armed_after(r) is not None, 15.0), \
-                    _tails(logs)
-                resumes_s.append((armed_after(restored_ns).t_ns - restored_ns) * 1e-9)
-                vent = next((t for t, state in _valve_events(logs["pi-low"])
-                             if t >= cut - 0.005 and state == "vented"), None)
+                restored = time.time()
+                # the laptop hears the valves armed again through the router ...
+                assert wait_until(lambda r=restored: armed_after(int(r * 1e9)) is not None,
+                                  15.0), _tails(logs)
+                # ... and the valve service's own log says when: the first state change to
+                # armed (valid commands from lqg again) after the link came back; its status
+                # goes out on that change and then at 1 Hz, so the log is the finer clock
+                events = _valve_events(logs["pi-low"])
+                vent = next((t for t, state in events if t >= cut - 0.005
+                             and state == "vented"), None)
                 assert vent is not None, _tails(logs)
                 vents_ms.append((vent - cut) * 1e3)
+                armed = next((t for t, state in events if t >= vent and state == "armed"), None)
+                assert armed is not None, _tails(logs)
+                resumes_s.append(max(0.0, armed - restored))
                 time.sleep(0.5)
             sub.undeclare()
     finally:
@@ -223,19 +234,18 @@ def test_the_loop_across_four_hosts_and_a_cut_link(lab, tmp_path):
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
     print(f"\nfour hosts: estimate vs truth {err_deg:.3f} deg RMS over 8 s of closed loop; "
-          f"link pi-high <-> pi-low cut {LINK_TRIALS} times: vented after max "
+          f"link pi-high <-> pi-low cut {LINK_TRIALS} times for {CUT_S} s in turn: "
+          f"vented after max "
           f"{max(vents_ms):.1f} ms (median {sorted(vents_ms)[LINK_TRIALS // 2]:.1f} ms); "
           f"control back after max {max(resumes_s):.2f} s "
           f"(median {sorted(resumes_s)[LINK_TRIALS // 2]:.2f} s); each: "
           f"{[round(r, 2) for r in resumes_s]}")
     assert err_deg < 1.0
     assert max(vents_ms) <= WATCHDOG_MS + 50.0, vents_ms
-    # control comes back by itself, mostly within a few tenths of a second; the issue's 2 s
-    # is not held in every trial: now and then TCP's retransmission back-off holds the
-    # commands for up to ~5 s after the link returns (seen in 4 of 7 runs of 20 cuts), so
-    # this asserts the median and a bound on the worst case, and the note says so
-    assert sorted(resumes_s)[LINK_TRIALS // 2] <= 0.5, resumes_s
-    assert max(resumes_s) <= 10.0, resumes_s
+    # control comes back by itself: the sessions' 1 s lease closes the dead link and the
+    # client reconnects every 100-250 ms (ZenohSettings), instead of waiting on TCP's
+    # retransmission back-off, which grows with the length of the cut
+    assert max(resumes_s) <= 2.0, resumes_s
     for host, p in procs.items():
         assert p.returncode in (0, -signal.SIGTERM), (host, p.returncode, _tails(logs))
         text = logs[host].read_text(errors="replace")

@@ -17,7 +17,7 @@ from orchestration.hosts import (
     router_command,
     service_command,
 )
-from orchestration.supervisor import CONFIG_ERROR_EXIT, Child, Supervisor
+from orchestration.supervisor import CONFIG_ERROR_EXIT, Child, RestartPolicy, Supervisor
 from orchestration.units import units
 from services.runtime.config import ConfigError
 
@@ -91,7 +91,8 @@ def test_supervisor_restarts_crashes_with_backoff_and_not_config_errors():
     crasher = _child("crasher", "import sys; sys.exit(1)")
     misconfigured = _child("misconfigured", f"import sys; sys.exit({CONFIG_ERROR_EXIT})")
     sleeper = _child("sleeper", "import time; time.sleep(60)")
-    sup = Supervisor([crasher, misconfigured, sleeper])
+    sup = Supervisor([crasher, misconfigured, sleeper],
+                     policy=RestartPolicy(backoff_start_s=0.5))
     started = time.monotonic()
     sup.run(duration_s=4.0)
     assert time.monotonic() - started < 8.0
@@ -101,6 +102,29 @@ def test_supervisor_restarts_crashes_with_backoff_and_not_config_errors():
     assert misconfigured.given_up and misconfigured.restarts == 0
     assert sleeper.restarts == 0
     assert sleeper.process.returncode is not None  # stopped by stop_all
+
+
+def test_a_child_that_ran_healthy_long_enough_restarts_after_the_first_backoff_again():
+    # runs 0.6 s, then crashes: past healthy_after_s each time, so the backoff never grows
+    flaky = _child("flaky", "import sys, time; time.sleep(0.6); sys.exit(1)")
+    crasher = _child("crasher", "import sys; sys.exit(1)")
+    policy = RestartPolicy(backoff_start_s=0.2, backoff_max_s=5.0, healthy_after_s=0.5)
+    sup = Supervisor([flaky, crasher], policy=policy)
+    sup.run(duration_s=4.5)
+    # flaky: a cycle of ~0.6 s running + 0.2 s backoff (+ start-up) -> at least 4 restarts;
+    # crasher: 0.2, 0.4, 0.8, 1.6 s ... -> at most 4 in 4.5 s
+    assert flaky.restarts >= 4, flaky.restarts
+    assert crasher.restarts <= 4, crasher.restarts
+    assert flaky.restarts > crasher.restarts
+
+
+def test_bad_restart_policy_names_the_field(tmp_path):
+    path = tmp_path / "hosts.toml"
+    path.write_text('[hosts.a]\nservices = ["plant"]\nrestart = { backoff_start_s = -1.0 }\n')
+    with pytest.raises(ConfigError) as info:
+        load_deployment(path)
+    assert info.value.field == "hosts.a.restart"
+    assert "backoff_start_s must be a positive number of seconds, got -1.0" in str(info.value)
 
 
 def test_supervisor_kills_a_child_that_ignores_sigterm():

@@ -98,6 +98,9 @@ def test_config_file_and_overrides(tmp_path):
         ('[zenoh]\nlisten = "tcp/0.0.0.0:1"\n', "zenoh.listen", "Expected `array`"),
         ("[zenoh]\nmulticast = true\n", "zenoh.multicast", "unknown field"),
         ("robot = 3\n", "robot", "Expected `str`"),
+        ("[zenoh]\nlease_ms = 0\n", "zenoh", "lease_ms must be a positive number of milli"),
+        ("[zenoh]\nreconnect_init_ms = 500\nreconnect_max_ms = 100\n", "zenoh",
+         "reconnect_max_ms must be at least reconnect_init_ms (500), got 100"),
         ("[zenoh\n", "<file>", "not valid TOML"),
     ],
 )

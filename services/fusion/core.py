@@ -138,6 +138,7 @@ class FusionCore:
             "pressure": Channel("pressure", self.settings.pressure_max_gap_s),
         }
         self.t_s: float | None = None  # the time the estimates refer to
+        self.t_newest_used_s = -math.inf  # the newest sample stamp any tick has fused or used
         self.rejected_counts: dict[str, int] = {name: 0 for name in ROWS}
         self.missing_input = 0
         self.reacquisitions = 0
@@ -248,7 +249,9 @@ class FusionCore:
         dt = span / n
         results: dict[str, TickResult] = {}
         last_rows: dict[str, dict[str, RowResult]] = {name: {} for name in self.estimators}
-        newest = -math.inf
+        # a tick with no sample (every channel gone quiet) predicts from the older ones: the
+        # newest sample behind the estimate is still the newest ever used, and it ages
+        newest = self.t_newest_used_s
         for j in range(n):
             t0 = self.t_s + j * dt
             t1 = t0 + dt
@@ -265,6 +268,7 @@ class FusionCore:
                     status = "rejected" if why == "frozen" else "absent"
                     last_rows[name][row_name] = RowResult(row_name, status, 0.0, 0.0, 0.0)
         self.t_s = t_est_s
+        self.t_newest_used_s = newest
         for name, est in self.estimators.items():
             for row_name, result in last_rows[name].items():
                 if result.status == "rejected" and name == self.primary:

@@ -11,7 +11,7 @@ import logging
 
 import msgspec
 
-from drivers.bno055 import BASE_ADDRESS, MODE_ACCGYRO, TIP_ADDRESS, Bno055
+from drivers.bno055 import BASE_ADDRESS, MODE_ACCGYRO, TIP_ADDRESS, Bno055, configure_all
 from drivers.buses import open_i2c
 from drivers.errors import DeviceError
 from schemas import ImuAngles, ImuRaw, keys
@@ -66,8 +66,7 @@ class ImuService(Service):
         self.read_errors = 0
 
     def _configure(self) -> None:
-        for imu in (self.base, self.tip):
-            imu.configure(MODE_ACCGYRO)
+        configure_all([self.base, self.tip], MODE_ACCGYRO)
 
     def run(self) -> None:
         self._configure()

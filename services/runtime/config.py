@@ -62,6 +62,24 @@ class ZenohSettings(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     tls_ca: str = ""
     tls_certificate: str = ""
     tls_private_key: str = ""
+    #: the session's lease: a link silent this long is closed and the client reconnects. A
+    #: short lease makes a reconnection, not TCP's retransmission back-off (seconds after a
+    #: cable is plugged back), decide how soon control comes back (keep-alives go at a
+    #: quarter of it)
+    lease_ms: int = 1000
+    #: how often a client retries its router after losing it: first after this, then
+    #: doubling up to reconnect_max_ms
+    reconnect_init_ms: int = 100
+    reconnect_max_ms: int = 250
+
+    def __post_init__(self) -> None:
+        for field in ("lease_ms", "reconnect_init_ms", "reconnect_max_ms"):
+            if getattr(self, field) <= 0:
+                raise ValueError(f"{field} must be a positive number of milliseconds, "
+                                 f"got {getattr(self, field)!r}")
+        if self.reconnect_max_ms < self.reconnect_init_ms:
+            raise ValueError(f"reconnect_max_ms must be at least reconnect_init_ms "
+                             f"({self.reconnect_init_ms}), got {self.reconnect_max_ms}")
 
 
 class ServiceConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):

@@ -28,12 +28,18 @@ def _read_secret(path: str, field: str) -> str:
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """A ``zenoh.Config`` for mode, endpoints and multicast scouting."""
+    """A ``zenoh.Config`` for mode, endpoints, scouting, lease, reconnection and security."""
+    # zenoh's own log goes to stderr when RUST_LOG asks for it (e.g. RUST_LOG=zenoh=debug)
+    zenoh.try_init_log_from_env()
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(settings.lease_ms))
+    conf.insert_json5("connect/retry", json.dumps({
+        "period_init_ms": settings.reconnect_init_ms,
+        "period_max_ms": settings.reconnect_max_ms, "period_increase_factor": 2}))
     if settings.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.user))
         conf.insert_json5("transport/auth/usrpwd/password",
