@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -107,27 +109,49 @@ def bench_controller(n: int = 20000, rounds: int = 5) -> float:
     return min(_median_us(one, max(n // rounds, 200)) for _ in range(rounds))
 
 
-def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",)) -> float:
+def bench_eval(name: str = "sine25", estimators: tuple[str, ...] = ("rekf",),
+               pipeline: bool | None = None, rounds: int = 3) -> float:
+    """Simulated seconds per wall-clock second of ``softfuse eval`` on one scenario, best of
+    ``rounds`` after a warm-up run (which loads or compiles the plant's machine code once per
+    process: see ``bench_startup_s``)."""
     from orchestration.evaluation import evaluate
 
     scenario = load_scenarios()[name]
-    t0 = time.perf_counter()
-    evaluate(scenario, list(estimators), FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz))
-    return scenario.duration_s / (time.perf_counter() - t0)
+    settings = FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        evaluate(scenario, list(estimators), settings, pipeline=pipeline)
+        best = min(best, time.perf_counter() - t0)
+    return scenario.duration_s / best
+
+
+def bench_startup_s() -> float:
+    """The one-time cost in a fresh process before the first evaluation: importing numba and
+    loading (or, the first time on a machine, compiling) the plant's integrator."""
+    code = ("import time; t = time.perf_counter(); from sim.plant import load_machine_code; "
+            "load_machine_code(); print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout.strip())
 
 
 def run_bench(as_json: bool) -> int:
     steps = bench_steps()
     control_us = bench_controller()
+    startup_s = bench_startup_s()
     speed = bench_eval()
+    speed_one_core = bench_eval(pipeline=False)
     speed_all = bench_eval(estimators=("rekf", "ekf", "ukf", "kf"))
     speed_closed = bench_eval("lqg_slow")
     if as_json:
         print(json.dumps({"fusion_step_us": {k: round(v, 2) for k, v in steps.items()},
                           "controller_step_us": round(control_us, 2),
                           "eval_speed_x_realtime": round(speed, 1),
+                          "eval_speed_x_realtime_one_core": round(speed_one_core, 1),
                           "eval_speed_x_realtime_all_estimators": round(speed_all, 1),
-                          "eval_speed_x_realtime_closed_loop": round(speed_closed, 1)}))
+                          "eval_speed_x_realtime_closed_loop": round(speed_closed, 1),
+                          "eval_startup_s": round(startup_s, 2)}))
         return 0
     print("one fusion step (predict + update with 3 measurements), median:")
     for name, us in steps.items():
@@ -135,7 +159,8 @@ def run_bench(as_json: bool) -> int:
     ratio = steps["filterpy_ekf"] / steps["rekf"]
     print(f"  rekf is {ratio:.1f}x faster than filterpy's EKF on the same model")
     print(f"one LQG controller step, median: {control_us:.2f} us (no Riccati solve in the loop)")
-    print(f"eval of a 60 s scenario: {speed:.0f}x real time (rekf), "
-          f"{speed_all:.0f}x with all four estimators, {speed_closed:.0f}x closed loop "
-          "(lqg_slow)")
+    print(f"eval of a 60 s scenario: {speed:.0f}x real time (rekf; the world and the "
+          f"estimators on two cores), {speed_one_core:.0f}x on one core, {speed_all:.0f}x with "
+          f"all four estimators, {speed_closed:.0f}x closed loop (lqg_slow, one core); once per "
+          f"process before the first: {startup_s:.2f} s (numba and the plant's machine code)")
     return 0

@@ -7,6 +7,9 @@ system, run deterministically per seed and much faster than real time (``softfus
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,7 +34,7 @@ from services.imu.angles import ImuAngleTracker
 from services.lqg.control import Controller, LqgSettings
 from services.valves.safety import ValveSafety, ValveSafetyConfig
 from services.wire.angle import WireAngleTracker
-from sim.plant import Plant, PneumaticLag
+from sim.plant import Plant, PneumaticLag, load_machine_code
 from sim.scenario import Scenario
 from sim.sensors import SensorSuite, TrueState
 from sim.waveforms import ScenarioReference
@@ -91,97 +94,77 @@ def _rmse_deg(t: np.ndarray, values: np.ndarray, ref_t: np.ndarray, ref: np.ndar
     )
 
 
-def evaluate(
-    scenario: Scenario,
-    estimators: list[str],
-    settings: FusionSettings | None = None,
-    keep_series: bool = False,
-    lqg: LqgSettings | None = None,
-    record: Callable[[str, Message], None] | None = None,
-) -> ScenarioResult:
-    """Simulate ``scenario`` once and run every estimator on the same sensor streams.
+class _World:
+    """The simulated robot and what its sensors and host clocks make of it, event by event:
+    plant, sensor models and the services' angle math (imu eq 3.5-3.7, wire eq 3.8).
 
-    Open loop (input = "pressure"), the plant follows the scenario's pressure waveform. Closed
-    loop (input = "angle"), the LQG controller (services.lqg) closes the loop on the first
-    estimator's estimate at control_rate_hz, through the valves' safety logic; the other
-    estimators run alongside on the same sensor streams.
-
-    ``record(relative_key, message)``, if given, receives what the services would have
-    published: imu/*/raw, imu/angles, wire/sample, valves/measured, valves/command (the
-    regulators' set point at each pressure sample), mocap/angle and sim/truth, with t_ns the
-    sample's time stamp from t = 0 at RECORD_EPOCH_NS (``sim.recording`` writes them to MCAP).
+    ``step`` advances the plant to an event, records the truth there, and returns the reading
+    the fusion would receive for a sensor event (None for a dropped sample, a mocap frame or
+    a tick). It also keeps every single sensor's angle and mocap, for their RMSE.
     """
-    settings = settings or FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
-    truth = scenario.truth
-    joint_true = NOMINAL.scaled(
-        stiffness=truth.stiffness_scale, damping=truth.damping_scale, alpha=truth.alpha_scale
-    )
-    plant = Plant(joint_true, PneumaticLag(inflate_tau_s=truth.inflate_tau_s,
-                                           deflate_tau_s=truth.deflate_tau_s))
-    suite = SensorSuite(scenario, joint_true)
-    imu_angles = ImuAngleTracker()
-    wire_angle = WireAngleTracker(scenario.wire.radial_distance_m)
-    core = FusionCore(settings=settings, estimator_names=estimators)
-    reference = ScenarioReference(scenario)
-    closed_loop = reference.mode == ReferenceMode.ANGLE
-    controller = Controller(NOMINAL, scenario.control_rate_hz, lqg) if closed_loop else None
-    valves = ValveSafety(ValveSafetyConfig(p_max_pa=scenario.p_max_psi * PSI_TO_PA))
-    held_command: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    latest: tuple[float, float] | None = None  # the controlled estimator's newest (q, q_dot)
-    tracking_sq: list[float] = []
-    ref_t: list[float] = []
-    ref_q: list[float] = []
 
-    # every event, in time order: (true time, priority, kind, index)
-    events: list[tuple[float, int, str, int]] = []
-    for priority, (kind, model) in enumerate(suite.models().items()):
-        events += [(model.stream.time_s(k), priority, kind, k) for k in range(model.stream.count)]
-    tick_period = 1.0 / scenario.fusion_rate_hz
-    n_ticks = int(math.floor(scenario.duration_s / tick_period)) + 1
-    events += [(m * tick_period, 9, "tick", m) for m in range(n_ticks)]
-    if closed_loop:
-        control_period = 1.0 / scenario.control_rate_hz
-        n_control = int(math.floor(scenario.duration_s / control_period)) + 1
-        events += [(m * control_period, 10, "control", m) for m in range(n_control)]
-    events.sort()
+    def __init__(self, scenario: Scenario, record: Callable[[str, Message], None] | None,
+                 ) -> None:
+        truth = scenario.truth
+        self.joint_true = NOMINAL.scaled(
+            stiffness=truth.stiffness_scale, damping=truth.damping_scale,
+            alpha=truth.alpha_scale)
+        self.plant = Plant(self.joint_true, PneumaticLag(inflate_tau_s=truth.inflate_tau_s,
+                                                         deflate_tau_s=truth.deflate_tau_s))
+        self.suite = SensorSuite(scenario, self.joint_true)
+        self.imu_angles = ImuAngleTracker()
+        self.wire_angle = WireAngleTracker(scenario.wire.radial_distance_m)
+        self.reference = ScenarioReference(scenario)
+        self.closed_loop = self.reference.mode == ReferenceMode.ANGLE
+        # the open loop's set points, sampled at the integration rate for the whole run
+        self.schedule = self.reference.pressure_schedule(0.0, scenario.duration_s,
+                                                         self.plant.substep_s)
+        self.held_command: tuple[float, float, float] = (0.0, 0.0, 0.0)  # closed loop
+        self.record = record
+        self.truth_t: list[float] = [0.0]
+        self.truth_q: list[float] = [0.0]
+        self.sensor_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+        self.sensor_true_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+        self.sensor_v: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
+        self.mocap_t: list[float] = []
+        self.mocap_v: list[float] = []
 
-    truth_t: list[float] = [0.0]
-    truth_q: list[float] = [0.0]
-    est_t: list[float] = []
-    est_q: dict[str, list[float]] = {name: [] for name in estimators}
-    sensor_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
-    sensor_true_t: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
-    sensor_v: dict[str, list[float]] = {name: [] for name in SENSOR_NAMES}
-    mocap_t: list[float] = []
-    mocap_v: list[float] = []
-    wire_rejections: list[float] = []
-    nis_sum: dict[str, dict[str, float]] = {name: {} for name in estimators}
-    nis_n: dict[str, dict[str, int]] = {name: {} for name in estimators}
+    def events(self, scenario: Scenario) -> list[tuple[float, int, str, int]]:
+        """Every event up to the scenario's end in time order: (true time, priority, kind,
+        index); kinds are the sensor models', "tick" (fusion) and "control" (closed loop)."""
+        events: list[tuple[float, int, str, int]] = []
+        for priority, (kind, model) in enumerate(self.suite.models().items()):
+            events += [(model.stream.time_s(k), priority, kind, k)
+                       for k in range(model.stream.count)]
+        tick_period = 1.0 / scenario.fusion_rate_hz
+        n_ticks = int(math.floor(scenario.duration_s / tick_period)) + 1
+        events += [(m * tick_period, 9, "tick", m) for m in range(n_ticks)]
+        if self.closed_loop:
+            control_period = 1.0 / scenario.control_rate_hz
+            n_control = int(math.floor(scenario.duration_s / control_period)) + 1
+            events += [(m * control_period, 10, "control", m) for m in range(n_control)]
+        events.sort()
+        return [e for e in events if e[0] <= scenario.duration_s]
 
-    def command(t_s: float) -> tuple[float, float, float]:
-        return reference.at(t_s)[3]
-
-    def advance_to(t_s: float) -> None:
+    def step(self, t_s: float, kind: str, k: int) -> tuple | None:  # noqa: C901, PLR0912
+        plant = self.plant
         if plant.t_s < t_s - 1e-12:
-            plant.advance(t_s - plant.t_s, held_command if closed_loop else command)
-
-    for t_s, _, kind, k in events:
-        if t_s > scenario.duration_s:
-            break
-        advance_to(t_s)
-        if truth_t[-1] < t_s:
-            truth_t.append(t_s)
-            truth_q.append(plant.x[0])
+            plant.advance(t_s - plant.t_s, self.held_command if self.closed_loop
+                          else self.schedule)
+        if self.truth_t[-1] < t_s:
+            self.truth_t.append(t_s)
+            self.truth_q.append(plant.x[0])
+        if kind in ("tick", "control"):
+            return None
         qdd = plant.qdd_rps2 if kind == "imu" else math.nan  # only the IMUs feel acceleration
         state = TrueState(t_s, plant.x[0], plant.x[1], qdd, plant.pressure_pa)
+        record = self.record
         if kind == "imu":
-            r = suite.imu.read(k, state)
+            r = self.suite.imu.read(k, state)
             if r is None:
-                continue
-            a = imu_angles.update(r.t_stamp_s, r.accel_base_mps2, r.gyro_base_rps,
-                                  r.accel_tip_mps2, r.gyro_tip_rps)
-            core.add_imu(r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps,
-                         accel_excess_mps2(a.accel_norm_base_mps2, a.accel_norm_tip_mps2))
+                return None
+            a = self.imu_angles.update(r.t_stamp_s, r.accel_base_mps2, r.gyro_base_rps,
+                                       r.accel_tip_mps2, r.gyro_tip_rps)
             if record is not None:
                 t_ns = _record_ns(r.t_stamp_s)
                 record(keys.imu_raw("base"), ImuRaw(t_ns=t_ns, seq=k, device="base",
@@ -196,28 +179,31 @@ def evaluate(
                     omega_gyro_rps=float(a.omega_gyro_rps),
                     accel_norm_base_mps2=float(a.accel_norm_base_mps2),
                     accel_norm_tip_mps2=float(a.accel_norm_tip_mps2)))
-            for name, value in (("accel", a.theta_accel_rad), ("gyro", a.theta_gyro_rad)):
-                sensor_t[name].append(r.t_stamp_s)
-                sensor_true_t[name].append(t_s)
-                sensor_v[name].append(value)
-        elif kind == "wire":
-            r = suite.wire.read(k, state)
+            stamps, true_t, values = self.sensor_t, self.sensor_true_t, self.sensor_v
+            stamps["accel"].append(r.t_stamp_s)
+            true_t["accel"].append(t_s)
+            values["accel"].append(a.theta_accel_rad)
+            stamps["gyro"].append(r.t_stamp_s)
+            true_t["gyro"].append(t_s)
+            values["gyro"].append(a.theta_gyro_rad)
+            return (r.t_stamp_s, a.theta_accel_rad, a.theta_gyro_rad, a.omega_gyro_rps,
+                    accel_excess_mps2(a.accel_norm_base_mps2, a.accel_norm_tip_mps2))
+        if kind == "wire":
+            r = self.suite.wire.read(k, state)
             if r is None:
-                continue
-            theta = wire_angle.update(r.t_stamp_s, r.l1_m, r.l2_m)
-            core.add_wire(r.t_stamp_s, theta)
+                return None
+            theta = self.wire_angle.update(r.t_stamp_s, r.l1_m, r.l2_m)
             if record is not None:
                 record(keys.WIRE_SAMPLE, WireSample(t_ns=_record_ns(r.t_stamp_s), seq=k,
                                                     l1_m=float(r.l1_m), l2_m=float(r.l2_m),
                                                     theta_wire_rad=float(theta),
                                                     raw_codes=(0, 0)))
-            sensor_t["wire"].append(r.t_stamp_s)
-            sensor_true_t["wire"].append(t_s)
-            sensor_v["wire"].append(theta)
-        elif kind == "pressure":
-            r = suite.pressure.read(k, state)
-            if r is not None:
-                core.add_pressure(r.t_stamp_s, r.pressure_pa)
+            self.sensor_t["wire"].append(r.t_stamp_s)
+            self.sensor_true_t["wire"].append(t_s)
+            self.sensor_v["wire"].append(theta)
+            return (r.t_stamp_s, theta)
+        if kind == "pressure":
+            r = self.suite.pressure.read(k, state)
             if record is not None:
                 t_ns = _record_ns(t_s)
                 record(keys.VALVES_COMMAND, PressureCommand(
@@ -229,73 +215,229 @@ def evaluate(
                 if r is not None:
                     record(keys.VALVES_MEASURED, PressureMeasured(
                         t_ns=_record_ns(r.t_stamp_s), seq=k, pressure_pa=_vec(r.pressure_pa)))
-        elif kind == "control":  # the lqg service on pi-high's clock, the valves on pi-low
-            _, q_ref, w_ref, _ = reference.at(t_s)
-            if reference.resting(t_s):
-                valves.command(t_s, (0.0, 0.0, 0.0), k + 1)
-            elif latest is not None:
-                p_cmd = controller.step(latest[0], latest[1], q_ref, w_ref)
-                valves.command(t_s, p_cmd, k + 1)
-            held_command = valves.tick(t_s)
-            ref_t.append(t_s)
-            ref_q.append(q_ref)
-            if t_s >= scenario.settle_s:
-                tracking_sq.append((plant.x[0] - q_ref) ** 2)
-        elif kind == "mocap":
-            r = suite.mocap.read(k, state)
-            if r is not None:
-                mocap_t.append(r.t_stamp_s)
-                mocap_v.append(r.value)
-                if record is not None:
-                    record(keys.MOCAP_ANGLE, MocapAngle(t_ns=_record_ns(r.t_stamp_s), seq=k,
-                                                        frame=k, theta_rad=float(r.value),
-                                                        tracking_valid=True))
-        else:  # fusion tick on pi-high's clock
-            t_est = t_s - settings.lag_s
-            results = core.tick(t_est)
-            if not results:
-                continue
-            est_t.append(t_est)
-            primary = results.get(core.primary)
-            if primary is not None:
-                latest = (primary.x[0], primary.x[1])
-            for name, res in results.items():
-                est_q[name].append(res.x[0])
-                if t_est >= scenario.settle_s:
-                    for row in res.rows.values():
-                        if row.status == "fused":
-                            nis_sum[name][row.name] = nis_sum[name].get(row.name, 0.0) + row.nis
-                            nis_n[name][row.name] = nis_n[name].get(row.name, 0) + 1
-            wire_row = results[core.primary].rows.get("wire")
-            if wire_row is not None and wire_row.status == "rejected":
-                wire_rejections.append(t_est)
+            return None if r is None else (r.t_stamp_s, r.pressure_pa)
+        r = self.suite.mocap.read(k, state)  # mocap: ground truth, never fused
+        if r is not None:
+            self.mocap_t.append(r.t_stamp_s)
+            self.mocap_v.append(r.value)
+            if record is not None:
+                record(keys.MOCAP_ANGLE, MocapAngle(t_ns=_record_ns(r.t_stamp_s), seq=k,
+                                                    frame=k, theta_rad=float(r.value),
+                                                    tracking_valid=True))
+        return None
 
+    def series(self) -> dict:
+        """What the estimation side needs back from the world at the end of a run."""
+        return {"truth_t": self.truth_t, "truth_q": self.truth_q, "sensor_t": self.sensor_t,
+                "sensor_true_t": self.sensor_true_t, "sensor_v": self.sensor_v,
+                "mocap_t": self.mocap_t, "mocap_v": self.mocap_v}
+
+
+class _Estimation:
+    """The fusion side: every estimator on the same readings, ticked on pi-high's clock."""
+
+    def __init__(self, scenario: Scenario, estimators: list[str],
+                 settings: FusionSettings) -> None:
+        self.scenario = scenario
+        self.settings = settings
+        self.core = FusionCore(settings=settings, estimator_names=estimators)
+        self.latest: tuple[float, float] | None = None  # the first estimator's (q, q_dot)
+        self.est_t: list[float] = []
+        self.est_q: dict[str, list[float]] = {name: [] for name in estimators}
+        self.wire_rejections: list[float] = []
+        self.nis_sum: dict[str, dict[str, float]] = {name: {} for name in estimators}
+        self.nis_n: dict[str, dict[str, int]] = {name: {} for name in estimators}
+
+    def consume(self, kind: str, reading: tuple) -> None:
+        core = self.core
+        if kind == "imu":
+            core.add_imu(*reading)
+        elif kind == "wire":
+            core.add_wire(*reading)
+        else:
+            core.add_pressure(*reading)
+
+    def tick(self, t_s: float) -> None:
+        t_est = t_s - self.settings.lag_s
+        core = self.core
+        results = core.tick(t_est)
+        if not results:
+            return
+        self.est_t.append(t_est)
+        primary = results.get(core.primary)
+        if primary is not None:
+            self.latest = (primary.x[0], primary.x[1])
+        settled = t_est >= self.scenario.settle_s
+        for name, res in results.items():
+            self.est_q[name].append(res.x[0])
+            if settled:
+                sums, counts = self.nis_sum[name], self.nis_n[name]
+                for row in res.rows.values():
+                    if row.status == "fused":
+                        sums[row.name] = sums.get(row.name, 0.0) + row.nis
+                        counts[row.name] = counts.get(row.name, 0) + 1
+        wire_row = results[core.primary].rows.get("wire")
+        if wire_row is not None and wire_row.status == "rejected":
+            self.wire_rejections.append(t_est)
+
+
+#: readings the world process sends the estimation process at a time
+_CHUNK = 2048
+
+
+def _world_process(scenario: Scenario, conn) -> None:  # noqa: ANN001 - a Connection
+    """The world's half of a pipelined evaluation: in event order, ("tick", t_s) for each
+    fusion tick and (kind, reading) for each reading the fusion receives, in chunks; then
+    None, then the world's series."""
+    world = _World(scenario, None)
+    chunk: list[tuple] = []
+    for t_s, _, kind, k in world.events(scenario):
+        reading = world.step(t_s, kind, k)
+        if kind == "tick":
+            chunk.append((kind, t_s))
+        elif reading is not None:
+            chunk.append((kind, reading))
+        else:
+            continue
+        if len(chunk) >= _CHUNK:
+            conn.send(chunk)
+            chunk = []
+    conn.send(chunk)
+    conn.send(None)
+    conn.send(world.series())
+    conn.close()
+
+
+def _can_pipeline() -> bool:
+    """Two cores, and no other Python thread that a fork could catch holding a lock."""
+    return (os.cpu_count() or 1) >= 2 and threading.active_count() == 1 and (
+        "fork" in multiprocessing.get_all_start_methods())
+
+
+def evaluate(
+    scenario: Scenario,
+    estimators: list[str],
+    settings: FusionSettings | None = None,
+    keep_series: bool = False,
+    lqg: LqgSettings | None = None,
+    record: Callable[[str, Message], None] | None = None,
+    pipeline: bool | None = None,
+) -> ScenarioResult:
+    """Simulate ``scenario`` once and run every estimator on the same sensor streams.
+
+    Open loop (input = "pressure"), the plant follows the scenario's pressure waveform. Closed
+    loop (input = "angle"), the LQG controller (services.lqg) closes the loop on the first
+    estimator's estimate at control_rate_hz, through the valves' safety logic; the other
+    estimators run alongside on the same sensor streams.
+
+    ``record(relative_key, message)``, if given, receives what the services would have
+    published: imu/*/raw, imu/angles, wire/sample, valves/measured, valves/command (the
+    regulators' set point at each pressure sample), mocap/angle and sim/truth, with t_ns the
+    sample's time stamp from t = 0 at RECORD_EPOCH_NS (``sim.recording`` writes them to MCAP).
+
+    ``pipeline``: open loop, the world (plant, sensors, angle math) does not depend on the
+    estimates, so it can run in a forked process while this one runs the estimators on its
+    readings, in the same order: the same result, about twice as fast on two cores. None
+    (the default) pipelines when it can (open loop, no ``record``, two cores, no other Python
+    thread in this process); False never does.
+    """
+    settings = settings or FusionSettings(fusion_rate_hz=scenario.fusion_rate_hz)
+    estimation = _Estimation(scenario, estimators, settings)
+    closed_loop = ScenarioReference(scenario).mode == ReferenceMode.ANGLE
+    if pipeline is None:
+        pipeline = _can_pipeline()
+    tracking_sq: list[float] = []
+    ref_t: list[float] = []
+    ref_q: list[float] = []
+    if pipeline and not closed_loop and record is None:
+        world_series = _run_pipelined(scenario, estimation)
+    else:
+        world = _World(scenario, record)
+        reference = world.reference
+        controller = Controller(NOMINAL, scenario.control_rate_hz, lqg) if closed_loop else None
+        valves = ValveSafety(ValveSafetyConfig(p_max_pa=scenario.p_max_psi * PSI_TO_PA))
+        for t_s, _, kind, k in world.events(scenario):
+            reading = world.step(t_s, kind, k)
+            if kind == "tick":  # the fusion, on pi-high's clock
+                estimation.tick(t_s)
+            elif kind == "control":  # the lqg service on pi-high's clock, the valves on pi-low
+                _, q_ref, w_ref, _ = reference.at(t_s)
+                latest = estimation.latest
+                if reference.resting(t_s):
+                    valves.command(t_s, (0.0, 0.0, 0.0), k + 1)
+                elif latest is not None:
+                    p_cmd = controller.step(latest[0], latest[1], q_ref, w_ref)
+                    valves.command(t_s, p_cmd, k + 1)
+                world.held_command = valves.tick(t_s)
+                ref_t.append(t_s)
+                ref_q.append(q_ref)
+                if t_s >= scenario.settle_s:
+                    tracking_sq.append((world.plant.x[0] - q_ref) ** 2)
+            elif reading is not None:
+                estimation.consume(kind, reading)
+        world_series = world.series()
+    return _result(scenario, estimators, estimation, world_series, keep_series,
+                   closed_loop, tracking_sq, ref_t, ref_q)
+
+
+def _run_pipelined(scenario: Scenario, estimation: _Estimation) -> dict:
+    """The world in a forked process, the estimators here, reading for reading."""
+    load_machine_code()  # the child inherits it instead of loading it again
+    ctx = multiprocessing.get_context("fork")
+    receiver, sender = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_world_process, args=(scenario, sender), daemon=True)
+    child.start()
+    sender.close()
+    try:
+        tick, consume = estimation.tick, estimation.consume
+        while (chunk := receiver.recv()) is not None:
+            for kind, value in chunk:
+                if kind == "tick":
+                    tick(value)
+                else:
+                    consume(kind, value)
+        series = receiver.recv()
+    finally:
+        receiver.close()
+        child.join(timeout=10)
+        if child.is_alive():
+            child.kill()
+    if child.exitcode != 0:
+        raise RuntimeError(f"the world process failed (exit {child.exitcode})")
+    return series
+
+
+def _result(scenario: Scenario, estimators: list[str], estimation: _Estimation,
+            w: dict, keep_series: bool, closed_loop: bool, tracking_sq: list[float],
+            ref_t: list[float], ref_q: list[float]) -> ScenarioResult:
+    """RMSE of every estimator and single sensor against truth and mocap, and the rest."""
     lo, hi = scenario.settle_s, scenario.duration_s
-    tt, tq = np.array(truth_t), np.array(truth_q)
-    mt, mq = np.array(mocap_t), np.array(mocap_v)
-    et = np.array(est_t)
+    tt, tq = np.array(w["truth_t"]), np.array(w["truth_q"])
+    mt, mq = np.array(w["mocap_t"]), np.array(w["mocap_v"])
+    et = np.array(estimation.est_t)
     rmse, rmse_mocap, max_err, series = {}, {}, {}, {"truth": (tt, tq), "mocap": (mt, mq)}
     for name in estimators:
-        values = np.array(est_q[name])
+        values = np.array(estimation.est_q[name])
         rmse[name], max_err[name] = _rmse_deg(et, values, tt, tq, lo, hi)
         rmse_mocap[name], _ = _rmse_deg(et, values, mt, mq, lo, hi)
         series[name] = (et, values)
     for name in SENSOR_NAMES:
-        values = np.array(sensor_v[name])
-        rmse[name], max_err[name] = _rmse_deg(np.array(sensor_true_t[name]), values, tt, tq,
-                                              lo, hi)
-        rmse_mocap[name], _ = _rmse_deg(np.array(sensor_t[name]), values, mt, mq, lo, hi)
-        series[name] = (np.array(sensor_t[name]), values)
+        values = np.array(w["sensor_v"][name])
+        rmse[name], max_err[name] = _rmse_deg(np.array(w["sensor_true_t"][name]), values, tt,
+                                              tq, lo, hi)
+        rmse_mocap[name], _ = _rmse_deg(np.array(w["sensor_t"][name]), values, mt, mq, lo, hi)
+        series[name] = (np.array(w["sensor_t"][name]), values)
     diverged = [n for n in estimators if not max_err[n] <= DIVERGED_DEG]
     wire_after = None
     for fault in scenario.faults:
         if fault.sensor == "wire" and fault.kind == "stuck":
-            after = [t for t in wire_rejections if t >= fault.from_s]
+            after = [t for t in estimation.wire_rejections if t >= fault.from_s]
             wire_after = (after[0] - fault.from_s) if after else None
     if closed_loop:
         series["reference"] = (np.array(ref_t), np.array(ref_q))
     tracking = (math.degrees(math.sqrt(sum(tracking_sq) / len(tracking_sq)))
                 if tracking_sq else None)
+    nis_sum, nis_n = estimation.nis_sum, estimation.nis_n
     return ScenarioResult(
         tracking_rmse_deg=tracking,
         name=scenario.name,
@@ -304,7 +446,7 @@ def evaluate(
         max_error_deg=max_err,
         diverged=diverged,
         series=series if keep_series else {},
-        rejected=dict(core.rejected_counts),
+        rejected=dict(estimation.core.rejected_counts),
         wire_rejected_after_s=wire_after,
         mean_nis={e: {r: nis_sum[e][r] / nis_n[e][r] for r in nis_sum[e]} for e in estimators},
     )

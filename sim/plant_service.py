@@ -62,20 +62,15 @@ class PlantService(Service):
 
     def run(self) -> None:
         start = time.monotonic()
-        waveform = ScenarioReference(self.scenario).at
-
-
-        def from_valves(_t_s: float) -> tuple[float, float, float]:
-            with self.lock:
-                return self.dac_setpoints
-
-        def from_waveform(t_s: float) -> tuple[float, float, float]:
-            return waveform(t_s)[3]
-
-        command = from_valves if self.params.setpoints == "valves" else from_waveform
-
+        reference = ScenarioReference(self.scenario)
+        from_valves = self.params.setpoints == "valves"
         for _ in self.node.every(self.params.rate_hz):
             t_s = time.monotonic() - start
+            if from_valves:  # what the emulated DAC last told the regulators, held
+                with self.lock:
+                    command = self.dac_setpoints
+            else:  # the scenario's waveform, sampled at the integration rate
+                command = reference.pressure_schedule(self.plant.t_s, t_s, self.plant.substep_s)
             self.plant.advance(max(t_s - self.plant.t_s, 0.0), command)
             q, qd = self.plant.x
             self.truth.put(

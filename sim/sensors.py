@@ -88,8 +88,11 @@ class _Stream:
         self.count = int(math.floor(scenario.duration_s * rate_hz)) + 1
         timing = scenario.timing
         self.offset_s = timing.clock_offset_s.get(SENSOR_HOST[name], 0.0)
-        self.jitter = rng.normal(0.0, timing.jitter_s, self.count) if timing.jitter_s else None
-        self.dropped = rng.random(self.count) < timing.drop_probability
+        # drawn as arrays (the random streams stay what they are), read as Python floats: a
+        # simulated minute reads each of them thousands of times
+        self.jitter = (rng.normal(0.0, timing.jitter_s, self.count).tolist()
+                       if timing.jitter_s else None)
+        self.dropped = (rng.random(self.count) < timing.drop_probability).tolist()
         self.faults: list[Fault] = [f for f in scenario.faults if f.sensor == name]
 
     def time_s(self, k: int) -> float:
@@ -118,15 +121,16 @@ class ImuModel:
         self.joint = joint
         self.stream = _Stream("imu", spec.rate_hz, scenario, rng)
         n = self.stream.count
-        self.accel_noise = rng.normal(0.0, spec.accel_noise_mps2, (n, 2, 3))
-        self.gyro_noise = rng.normal(0.0, spec.gyro_noise_rps, (n, 2, 3))
+        self.accel_noise = rng.normal(0.0, spec.accel_noise_mps2, (n, 2, 3)).tolist()
+        self.gyro_noise = rng.normal(0.0, spec.gyro_noise_rps, (n, 2, 3)).tolist()
         spikes = rng.random((n, 2)) < spec.spike_probability
-        self.accel_spikes = rng.normal(0.0, spec.spike_mps2, (n, 2, 3)) * spikes[:, :, None]
+        self.accel_spikes = (rng.normal(0.0, spec.spike_mps2, (n, 2, 3))
+                             * spikes[:, :, None]).tolist()
         steps = rng.normal(
             0.0, spec.gyro_bias_walk_rps_per_sqrt_s * math.sqrt(self.stream.period_s), n
         )
         steps[0] = 0.0
-        self.bias_rps = spec.gyro_bias_rps + np.cumsum(steps)
+        self.bias_rps = (spec.gyro_bias_rps + np.cumsum(steps)).tolist()
         self.misalignment_rad = math.radians(spec.tip_misalignment_deg)
         self.yaw_rad = math.radians(spec.tip_mount_yaw_deg)
         self._held: ImuReading | None = None
@@ -155,16 +159,16 @@ class ImuModel:
         bias = self.bias_rps[k]  # tip minus base, about the bending axis (-x of the tip)
         an, gn, sp = self.accel_noise[k], self.gyro_noise[k], self.accel_spikes[k]
         if fault is not None and fault.kind == "spike":
-            sp = sp + self.spec.spike_mps2
+            sp = [[v + self.spec.spike_mps2 for v in row] for row in sp]
         reading = ImuReading(
             s.stamp_s(k),
-            (an[0, 0] + sp[0, 0], an[0, 1] + sp[0, 1], g + an[0, 2] + sp[0, 2]),
-            (gn[0, 0], gn[0, 1], gn[0, 2]),
-            (f_tip[0] + an[1, 0] + sp[1, 0], f_tip[1] + an[1, 1] + sp[1, 1],
-             f_tip[2] + an[1, 2] + sp[1, 2]),
-            (scale * w_tip[0] - bias * math.cos(self.yaw_rad) + gn[1, 0],
-             scale * w_tip[1] + bias * math.sin(self.yaw_rad) + gn[1, 1],
-             scale * w_tip[2] + gn[1, 2]),
+            (an[0][0] + sp[0][0], an[0][1] + sp[0][1], g + an[0][2] + sp[0][2]),
+            (gn[0][0], gn[0][1], gn[0][2]),
+            (f_tip[0] + an[1][0] + sp[1][0], f_tip[1] + an[1][1] + sp[1][1],
+             f_tip[2] + an[1][2] + sp[1][2]),
+            (scale * w_tip[0] - bias * math.cos(self.yaw_rad) + gn[1][0],
+             scale * w_tip[1] + bias * math.sin(self.yaw_rad) + gn[1][1],
+             scale * w_tip[2] + gn[1][2]),
         )
         if fault is None or fault.kind != "stuck":
             self._held = reading
@@ -181,7 +185,7 @@ class WireModel:
         self.spec = spec
         self.joint = joint
         self.stream = _Stream("wire", spec.rate_hz, scenario, rng)
-        self.noise = rng.normal(0.0, spec.noise_m, (self.stream.count, 2))
+        self.noise = rng.normal(0.0, spec.noise_m, (self.stream.count, 2)).tolist()
         rest = wire_lengths_m(0.0, joint.length_m, spec.radial_distance_m)
         self.lagged = list(rest)
         self.output = list(rest)
@@ -210,11 +214,12 @@ class WireModel:
             return None
         if fault is not None and fault.kind == "stuck":
             if self._held is None:
-                self._held = (self.output[0] + self.noise[k, 0], self.output[1] + self.noise[k, 1])
+                noise = self.noise[k]
+                self._held = (self.output[0] + noise[0], self.output[1] + noise[1])
             return WireReading(s.stamp_s(k), *self._held)
         self._held = None
         return WireReading(
-            s.stamp_s(k), self.output[0] + self.noise[k, 0], self.output[1] + self.noise[k, 1]
+            s.stamp_s(k), self.output[0] + self.noise[k][0], self.output[1] + self.noise[k][1]
         )
 
 
@@ -223,7 +228,8 @@ class MocapModel:
 
     def __init__(self, scenario: Scenario, rng: np.random.Generator):
         self.stream = _Stream("mocap", scenario.mocap.rate_hz, scenario, rng)
-        self.noise = rng.normal(0.0, math.radians(scenario.mocap.noise_deg), self.stream.count)
+        self.noise = rng.normal(0.0, math.radians(scenario.mocap.noise_deg),
+                                self.stream.count).tolist()
 
     def read(self, k: int, truth: TrueState) -> ScalarReading | None:
         if self.stream.dropped[k] or self.stream.fault_at(truth.t_s) is not None:

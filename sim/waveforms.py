@@ -14,25 +14,31 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from model.parameters import PSI_TO_PA
 from schemas import ReferenceMode
+from sim.plant import CommandSchedule
 from sim.scenario import Scenario
 
 WAVEFORMS = ("square", "sine")
 
 
 def pressure_waveform_pa(
-    t_s: float, waveform: str, amplitude_pa: float, frequency_hz: float, rest_s: float
-) -> float:
-    """The bending chamber's (p3) set point at time t_s [Pa]."""
-    tau = t_s - rest_s
-    if tau < 0.0:
-        return 0.0
+    t_s: float | np.ndarray, waveform: str, amplitude_pa: float, frequency_hz: float,
+    rest_s: float,
+) -> float | np.ndarray:
+    """The bending chamber's (p3) set point at time t_s [Pa]: a float for a float, an array
+    of the same shape for an array of times (the plant samples it at every substep)."""
+    if waveform not in WAVEFORMS:
+        raise ValueError(f"waveform must be one of {WAVEFORMS}, got {waveform!r}")
+    tau = np.asarray(t_s, dtype=np.float64) - rest_s
     if waveform == "square":
-        return amplitude_pa if (tau * frequency_hz) % 1.0 < 0.5 else 0.0
-    if waveform == "sine":
-        return 0.5 * amplitude_pa * (1.0 - math.cos(2.0 * math.pi * frequency_hz * tau))
-    raise ValueError(f"waveform must be one of {WAVEFORMS}, got {waveform!r}")
+        p = np.where((tau * frequency_hz) % 1.0 < 0.5, amplitude_pa, 0.0)
+    else:
+        p = 0.5 * amplitude_pa * (1.0 - np.cos(2.0 * math.pi * frequency_hz * tau))
+    p = np.where(tau < 0.0, 0.0, p)
+    return float(p) if p.ndim == 0 else p
 
 
 def angle_waveform_rad(
@@ -66,6 +72,18 @@ class ScenarioReference:
         """Before rest_s: no pressure at all (the sensors calibrate on the resting robot), so a
         closed loop commands zero rather than regulate q to 0."""
         return t_s < self.scenario.rest_s
+
+    def pressure_schedule(self, t0_s: float, t1_s: float, dt_s: float = 1e-3) -> CommandSchedule:
+        """The chambers' set points [Pa] from t0_s to t1_s sampled every dt_s: the open loop's
+        waveform (zero in angle mode, where the controller sets them)."""
+        n = max(int(math.ceil((t1_s - t0_s) / dt_s - 1e-9)), 0) + 1
+        out = np.zeros((n, 3))
+        if self.mode == ReferenceMode.PRESSURE:
+            s = self.scenario
+            t = t0_s + dt_s * np.arange(n)
+            out[:, 2] = pressure_waveform_pa(t, s.waveform, self.amplitude_pa, s.frequency_hz,
+                                             s.rest_s)
+        return CommandSchedule(t0_s, dt_s, out)
 
     def at(self, t_s: float) -> tuple[ReferenceMode, float, float, tuple[float, float, float]]:
         s = self.scenario

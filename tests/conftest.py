@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -61,3 +65,19 @@ class FakeTime:
 
     def sleep(self, s: float) -> None:
         self.now += s
+
+
+def start_sim(*args: str) -> subprocess.Popen:
+    """``softfuse sim ARGS`` in a session of its own, stdout and stderr piped (text)."""
+    return subprocess.Popen([sys.executable, "-m", "orchestration.cli", "sim", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def kill_sim(sim: subprocess.Popen) -> None:
+    """Kill a ``start_sim`` that is still running, with every service it started: killing the
+    supervisor alone would leave its children running (and loading the machine)."""
+    if sim.poll() is None:
+        os.killpg(sim.pid, signal.SIGKILL)
+        sim.wait(timeout=10)
+

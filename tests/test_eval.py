@@ -30,6 +30,24 @@ def test_evaluation_is_deterministic_per_seed(short_file):
     assert a.rmse_deg == b.rmse_deg
 
 
+def test_the_pipelined_evaluation_is_the_serial_one(short_file):
+    """The world in a forked process and the estimators here give the very same numbers as
+    one process doing both, fault scenarios included (wire_stuck: the same rejection time)."""
+    short_file.with_name("pipe.toml").write_text(  # 30 s: the wire freezes at 20 s
+        short_file.read_text().replace("duration_s = 20.0", "duration_s = 30.0"))
+    scenarios = load_scenarios(short_file.with_name("pipe.toml"))
+    for name in ("sine25", "wire_stuck"):
+        serial = evaluate(scenarios[name], ["rekf", "ukf"], pipeline=False, keep_series=True)
+        piped = evaluate(scenarios[name], ["rekf", "ukf"], pipeline=True, keep_series=True)
+        assert piped.rmse_deg == serial.rmse_deg, name
+        assert piped.rmse_mocap_deg == serial.rmse_mocap_deg
+        assert piped.mean_nis == serial.mean_nis and piped.rejected == serial.rejected
+        assert piped.wire_rejected_after_s == serial.wire_rejected_after_s
+        for key, (t, v) in serial.series.items():
+            assert (piped.series[key][0] == t).all() and (piped.series[key][1] == v).all(), key
+    assert serial.wire_rejected_after_s is not None  # the stuck wire was seen in both
+
+
 @pytest.fixture(scope="module")
 def other_seed_file(tmp_path_factory):
     """The benchmark as it is, but seed 7: a realisation the tuning never saw."""

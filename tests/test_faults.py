@@ -9,7 +9,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -17,7 +16,7 @@ import pytest
 import zenoh
 from test_integration_processes import _spawn, _stop
 
-from conftest import free_port, wait_until
+from conftest import free_port, kill_sim, start_sim, wait_until
 from model.parameters import PSI_TO_PA
 from orchestration.hosts import default_hosts_text
 from orchestration.supervisor import wait_for_tcp
@@ -132,10 +131,8 @@ def test_fusion_imu_wire_and_router_killed_under_the_supervisor_recover(tmp_path
     scenarios = tmp_path / "long.toml"
     scenarios.write_text(default_scenarios_path().read_text()
                          .replace("duration_s = 60.0", f"duration_s = {duration_s}"))
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "orchestration.cli", "sim", "--scenarios", str(scenarios),
-         "--hosts", str(hosts), "--duration", str(duration_s), "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = start_sim("--scenarios", str(scenarios), "--hosts", str(hosts),
+                    "--duration", str(duration_s), "--json")
     arrivals: dict[str, list[float]] = {"fusion": [], "imu": [], "wire": []}
     lock = threading.Lock()
     source_of = {keys.full_key(robot, keys.STATE_ESTIMATE): "fusion",
@@ -197,8 +194,7 @@ def test_fusion_imu_wire_and_router_killed_under_the_supervisor_recover(tmp_path
                 sub.undeclare()
         out, err = sim.communicate(timeout=duration_s + 120)
     finally:
-        if sim.poll() is None:
-            sim.kill()
+        kill_sim(sim)
     assert sim.returncode == 0, err[-3000:]
     result = json.loads(out.strip().splitlines()[-1])
     summary = {name: f"max {max(v):.2f} s, median {sorted(v)[len(v) // 2]:.2f} s over {len(v)}"

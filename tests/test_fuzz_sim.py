@@ -8,15 +8,13 @@ from __future__ import annotations
 
 import json
 import random
-import subprocess
-import sys
 import threading
 import time
 
 import msgpack
 import zenoh
 
-from conftest import free_port, wait_until
+from conftest import free_port, kill_sim, start_sim, wait_until
 from model.parameters import PSI_TO_PA
 from orchestration.hosts import default_hosts_text
 from schemas import SchemaError, decode, encode, keys
@@ -92,10 +90,8 @@ def test_fuzzing_every_subscribed_key_of_a_running_sim(tmp_path):
     scenarios = tmp_path / "short.toml"
     scenarios.write_text(default_scenarios_path().read_text()
                          .replace("duration_s = 60.0", "duration_s = 30.0"))
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "orchestration.cli", "sim", "--scenario", "sine25",
-         "--scenarios", str(scenarios), "--hosts", str(hosts), "--duration", "30", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = start_sim("--scenario", "sine25", "--scenarios", str(scenarios), "--hosts", str(hosts),
+                    "--duration", "30", "--json")
     rng = random.Random(20261214)
     payloads = {k: _bad_variants(k, rng) for k in FUZZED}
     max_output = [0.0]
@@ -132,8 +128,7 @@ def test_fuzzing_every_subscribed_key_of_a_running_sim(tmp_path):
             for s in subs:
                 s.undeclare()
     finally:
-        if sim.poll() is None:
-            sim.kill()
+        kill_sim(sim)
     assert sim.returncode == 0, err[-3000:]
     assert "Traceback" not in err
     result = json.loads(out.strip().splitlines()[-1])

@@ -11,7 +11,7 @@ import pytest
 from model.parameters import NOMINAL, PSI_TO_PA
 from services.imu.angles import ImuAngleTracker
 from services.runtime.config import ConfigError
-from sim.plant import Plant, PneumaticLag
+from sim.plant import CommandSchedule, Plant, PneumaticLag
 from sim.scenario import default_scenarios_path, load_scenarios, sweep_names
 from sim.sensors import SensorSuite, TrueState
 
@@ -149,6 +149,34 @@ def test_plant_integrates_eq_3_9_accurately():
     assert plant.x[0] == pytest.approx(sol.y[0, -1], abs=1e-9)
     assert plant.x[1] == pytest.approx(sol.y[1, -1], abs=1e-9)
     assert plant.t_s == pytest.approx(3.0)
+
+
+def test_a_schedule_is_the_same_as_holding_each_of_its_set_points_for_a_substep():
+    rng = np.random.default_rng(3)
+    set_points = np.zeros((400, 3))
+    set_points[:, 2] = rng.uniform(0.0, 2e5, 400)  # a new set point every millisecond
+    set_points[:, 0] = rng.uniform(0.0, 1e5, 400)
+    followed = Plant(NOMINAL, PneumaticLag())
+    followed.advance(0.4, CommandSchedule(0.0, 1e-3, set_points))
+    held = Plant(NOMINAL, PneumaticLag())
+    for row in set_points:
+        held.advance(1e-3, tuple(row))
+    assert followed.x == pytest.approx(held.x, rel=1e-12, abs=1e-15)
+    assert followed.pressure_pa == pytest.approx(held.pressure_pa, rel=1e-12)
+    assert followed.command_pa == tuple(set_points[-1])
+    assert followed.t_s == pytest.approx(0.4)
+
+
+def test_the_waveform_of_many_times_is_the_waveform_of_each():
+    from sim.waveforms import pressure_waveform_pa
+
+    t = np.linspace(-1.0, 30.0, 3001)
+    for waveform in ("square", "sine"):
+        many = pressure_waveform_pa(t, waveform, 1.7e5, 0.25, 2.0)
+        each = [pressure_waveform_pa(float(x), waveform, 1.7e5, 0.25, 2.0) for x in t]
+        assert many.tolist() == each and isinstance(each[0], float)
+    with pytest.raises(ValueError, match="waveform must be one of"):
+        pressure_waveform_pa(1.0, "triangle", 1.0, 1.0, 0.0)
 
 
 def test_pneumatic_lag_is_slower_deflating():

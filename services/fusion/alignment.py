@@ -86,7 +86,7 @@ class Channel:
             return None
         w = (t_s - t0) / (t1 - t0)
         v0, v1 = self.values[i - 1], self.values[i]
-        return tuple(a + w * (b - a) for a, b in zip(v0, v1, strict=True)), t1
+        return tuple([a + w * (b - a) for a, b in zip(v0, v1)]), t1  # noqa: B905 - equal lengths
 
     def frozen_for_s(self, t_s: float) -> float:
         """How long the reading has repeated the very same value, as of t_s.

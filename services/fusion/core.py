@@ -138,6 +138,14 @@ class FusionCore:
             "pressure": Channel("pressure", self.settings.pressure_max_gap_s),
         }
         self.t_s: float | None = None  # the time the estimates refer to
+        # the rows in use, grouped by channel: (name, component, state index, settings, R)
+        by_channel: dict[str, list[tuple[str, int, int, SensorSettings, float]]] = {}
+        for name, (channel, component, index) in ROWS.items():
+            cfg = self.settings.sensors.get(name)
+            if cfg is not None and cfg.use:
+                by_channel.setdefault(channel, []).append(
+                    (name, component, index, cfg, cfg.std * cfg.std))
+        self._active_rows = list(by_channel.items())
         self.t_newest_used_s = -math.inf  # the newest sample stamp any tick has fused or used
         self.rejected_counts: dict[str, int] = {name: 0 for name in ROWS}
         self.missing_input = 0
@@ -178,28 +186,27 @@ class FusionCore:
         rows = []
         missing: dict[str, str] = {}
         newest = -math.inf
-        cache: dict[str, tuple[tuple[float, ...], float] | None] = {}
-        for name, (channel, component, index) in ROWS.items():
-            cfg = self.settings.sensors.get(name)
-            if cfg is None or not cfg.use:
-                continue
-            if channel not in cache:
-                cache[channel] = self.channels[channel].at(t_s)
-            found = cache[channel]
+        for channel_name, channel_rows in self._active_rows:
+            channel = self.channels[channel_name]
+            found = channel.at(t_s)
             if found is None:
-                missing[name] = "absent"
+                for name, *_ in channel_rows:
+                    missing[name] = "absent"
                 continue
-            if self.channels[channel].frozen_for_s(t_s) >= cfg.frozen_s:
-                missing[name] = "frozen"
-                continue
+            frozen_s = channel.frozen_for_s(t_s)
             value, stamp = found
-            newest = max(newest, stamp)
-            r_var = cfg.std * cfg.std
-            if name == "accel" and cfg.std_per_excess_rad_per_mps2 > 0.0:
-                # the IMUs feel more than gravity: the accelerometer angle is worth less
-                extra = cfg.std_per_excess_rad_per_mps2 * value[3]
-                r_var += extra * extra
-            rows.append(Row(name, value[component], index, r_var, cfg.gate_nis))
+            for name, component, index, cfg, r_var in channel_rows:
+                if frozen_s >= cfg.frozen_s:
+                    missing[name] = "frozen"
+                    continue
+                newest = max(newest, stamp)
+                if name == "accel" and cfg.std_per_excess_rad_per_mps2 > 0.0:
+                    # the IMUs feel more than gravity: the accelerometer angle is worth less
+                    extra = cfg.std_per_excess_rad_per_mps2 * value[3]
+                    rows.append(Row(name, value[component], index, r_var + extra * extra,
+                                    cfg.gate_nis))
+                else:
+                    rows.append(Row(name, value[component], index, r_var, cfg.gate_nis))
         return rows, missing, newest
 
     def _start_from(self, est: Estimator, rows: list[Row]) -> None:
@@ -211,8 +218,9 @@ class FusionCore:
     def _watch_gates(self, name: str, est: Estimator, t_s: float, rows: list[Row],
                      results: list[RowResult]) -> None:
         """Restart an estimator whose every angle row has been gated out for too long."""
-        angle_results = [r for r, row in zip(results, rows, strict=True) if row.index == ANGLE]
-        if not angle_results or any(r.status == "fused" for r in angle_results):
+        angle_names = [row.name for row in rows if row.index == ANGLE]
+        if not angle_names or any(r.status == "fused" for r in results
+                                  if r.name in angle_names):
             self._gated_since[name] = None
             return
         since = self._gated_since[name]
@@ -270,12 +278,14 @@ class FusionCore:
         self.t_s = t_est_s
         self.t_newest_used_s = newest
         for name, est in self.estimators.items():
-            for row_name, result in last_rows[name].items():
-                if result.status == "rejected" and name == self.primary:
-                    self.rejected_counts[row_name] += 1
+            rows_now = last_rows[name]
+            if name == self.primary:
+                for row_name, result in rows_now.items():
+                    if result.status == "rejected":
+                        self.rejected_counts[row_name] += 1
             x, p = est.output()
-            results[name] = TickResult(t_est_s, list(x), [list(r) for r in p],
-                                       last_rows[name], newest)
+            # the estimators assign new lists at every step: these stay as they are
+            results[name] = TickResult(t_est_s, x, p, rows_now, newest)
         return results
 
     @property
