@@ -116,25 +116,27 @@ def test_a_slow_tick_uses_every_sample_since_the_last():
     assert slow_result.x[0] > 0.15  # about 0.4 rad/s for 0.5 s
 
 
-def test_stamps_newest_sample_used():
+def _core_fed_for_1_s() -> FusionCore:
+    """Imu at 100 Hz (1 ms after each 10 ms), wire 2 ms after, pressure on the 10 ms; the last
+    bit of each reading varies, as real readings do."""
     core = _core()
     for k in range(100):
         tiny = 1e-6 * (k % 7)
         core.add_imu(k * 0.01 + 0.001, 0.1 + tiny, 0.1, tiny)
         core.add_wire(k * 0.01 + 0.002, 0.1 + tiny)
         core.add_pressure(k * 0.01, (0.0, 0.0, 0.0))
+    return core
+
+
+def test_stamps_newest_sample_used():
+    core = _core_fed_for_1_s()
     core.tick(0.5)
     result = core.tick(0.505)["ekf"]
     assert result.t_newest_sample_s == pytest.approx(0.512)
 
 
 def test_an_estimate_with_no_new_sample_keeps_the_age_of_the_last_one():
-    core = _core()
-    for k in range(100):
-        tiny = 1e-6 * (k % 7)
-        core.add_imu(k * 0.01 + 0.001, 0.1 + tiny, 0.1, tiny)
-        core.add_wire(k * 0.01 + 0.002, 0.1 + tiny)
-        core.add_pressure(k * 0.01, (0.0, 0.0, 0.0))
+    core = _core_fed_for_1_s()
     core.tick(0.5)
     core.tick(0.98)  # the last samples bracketing a tick
     used = core.tick(0.99)["ekf"].t_newest_sample_s
