@@ -114,8 +114,15 @@ def test_fuzzing_every_subscribed_key_of_a_running_sim(tmp_path):
                                                 lambda s: seen.append(s))
             assert wait_until(lambda: bool(seen), 30.0)  # the last service is up
             time.sleep(3.0)
-            publishers = {k: session.declare_publisher(keys.full_key("trunk", k))
-                          for k in FUZZED}
+            # BLOCK: the fuzzer's own queue must not drop what it sends (DROP, the default,
+            # sheds bursts when the machine is busy), or the counts could not be exact
+            publishers = {k: session.declare_publisher(
+                keys.full_key("trunk", k), congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in FUZZED}
+            # a new publisher sends nothing until it has heard of a subscriber: wait for the
+            # routes, so that every bad message reaches the services that should count it
+            assert wait_until(lambda: all(p.matching_status.matching
+                                          for p in publishers.values()), 10.0)
             for i in range(PER_KEY):
                 for k in FUZZED:
                     publishers[k].put(payloads[k][i])
