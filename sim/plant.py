@@ -9,7 +9,6 @@ first run): 60 000 RK4 steps a simulated minute are the evaluation's largest cos
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import msgspec
 import numba
@@ -18,6 +17,7 @@ import numpy as np
 from model.dynamics import BENDING_ROW, Vec2, Vec3, dynamics
 from model.parameters import JointParameters
 from model.pcc_generated import dynamics_terms
+from sim.waveforms import CommandSchedule
 
 
 class PneumaticLag(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -123,15 +123,6 @@ class Plant:
         c1, c2, c3 = set_points[row].tolist()
         self.command_pa = (c1, c2, c3)
         self.t_s += n_full * h + h_last
-
-
-class CommandSchedule(NamedTuple):
-    """Set points sampled in time: ``set_points_pa[k]`` (shape (n, 3), Pa) holds from
-    t0_s + k dt_s to t0_s + (k + 1) dt_s; before and after the samples, the first and last."""
-
-    t0_s: float
-    dt_s: float
-    set_points_pa: np.ndarray
 
 
 def load_machine_code() -> None:

@@ -13,15 +13,24 @@ square: q_ref = center - half_range for the first half of each period, center + 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from model.parameters import PSI_TO_PA
 from schemas import ReferenceMode
-from sim.plant import CommandSchedule
 from sim.scenario import Scenario
 
 WAVEFORMS = ("square", "sine")
+
+
+class CommandSchedule(NamedTuple):
+    """Set points sampled in time: ``set_points_pa[k]`` (shape (n, 3), Pa) holds from
+    t0_s + k dt_s to t0_s + (k + 1) dt_s; before and after the samples, the first and last."""
+
+    t0_s: float
+    dt_s: float
+    set_points_pa: np.ndarray
 
 
 def pressure_waveform_pa(

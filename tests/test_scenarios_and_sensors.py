@@ -11,9 +11,10 @@ import pytest
 from model.parameters import NOMINAL, PSI_TO_PA
 from services.imu.angles import ImuAngleTracker
 from services.runtime.config import ConfigError
-from sim.plant import CommandSchedule, Plant, PneumaticLag
+from sim.plant import Plant, PneumaticLag
 from sim.scenario import default_scenarios_path, load_scenarios, sweep_names
 from sim.sensors import SensorSuite, TrueState
+from sim.waveforms import CommandSchedule
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "bench" / "scenarios.toml"
 
