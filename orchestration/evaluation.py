@@ -1,7 +1,9 @@
-"""Offline evaluation: plant, sensors, angle math and estimators in one process, simulated time.
+"""Offline evaluation: plant, sensors, angle math and estimators on simulated time.
 
 The same model, sensor models, angle trackers, alignment and estimators as the distributed
-system, run deterministically per seed and much faster than real time (``softfuse eval``).
+system, run deterministically per seed and much faster than real time (``softfuse eval``):
+``_World`` is the robot and its sensors, ``_Estimation`` the fusion. One process runs both, or,
+open loop, a forked process runs the world beside this one (``evaluate(pipeline=...)``).
 """
 
 from __future__ import annotations
