@@ -107,6 +107,7 @@ class _World:
 
     def __init__(self, scenario: Scenario, record: Callable[[str, Message], None] | None,
                  ) -> None:
+        self.scenario = scenario
         truth = scenario.truth
         self.joint_true = NOMINAL.scaled(
             stiffness=truth.stiffness_scale, damping=truth.damping_scale,
@@ -119,8 +120,8 @@ class _World:
         self.reference = ScenarioReference(scenario)
         self.closed_loop = self.reference.mode == ReferenceMode.ANGLE
         # the open loop's set points, sampled at the integration rate for the whole run
-        self.schedule = self.reference.pressure_schedule(0.0, scenario.duration_s,
-                                                         self.plant.substep_s)
+        self.schedule = None if self.closed_loop else self.reference.pressure_schedule(
+            0.0, scenario.duration_s, self.plant.substep_s)
         self.held_command: tuple[float, float, float] = (0.0, 0.0, 0.0)  # closed loop
         self.record = record
         self.truth_t: list[float] = [0.0]
@@ -131,9 +132,10 @@ class _World:
         self.mocap_t: list[float] = []
         self.mocap_v: list[float] = []
 
-    def events(self, scenario: Scenario) -> list[tuple[float, int, str, int]]:
+    def events(self) -> list[tuple[float, int, str, int]]:
         """Every event up to the scenario's end in time order: (true time, priority, kind,
         index); kinds are the sensor models', "tick" (fusion) and "control" (closed loop)."""
+        scenario = self.scenario
         events: list[tuple[float, int, str, int]] = []
         for priority, (kind, model) in enumerate(self.suite.models().items()):
             events += [(model.stream.time_s(k), priority, kind, k)
@@ -293,7 +295,7 @@ def _world_process(scenario: Scenario, conn) -> None:  # noqa: ANN001 - a Connec
     None, then the world's series."""
     world = _World(scenario, None)
     chunk: list[tuple] = []
-    for t_s, _, kind, k in world.events(scenario):
+    for t_s, _, kind, k in world.events():
         reading = world.step(t_s, kind, k)
         if kind == "tick":
             chunk.append((kind, t_s))
@@ -358,7 +360,7 @@ def evaluate(
         reference = world.reference
         controller = Controller(NOMINAL, scenario.control_rate_hz, lqg) if closed_loop else None
         valves = ValveSafety(ValveSafetyConfig(p_max_pa=scenario.p_max_psi * PSI_TO_PA))
-        for t_s, _, kind, k in world.events(scenario):
+        for t_s, _, kind, k in world.events():
             reading = world.step(t_s, kind, k)
             if kind == "tick":  # the fusion, on pi-high's clock
                 estimation.tick(t_s)

@@ -155,13 +155,16 @@ def _integrate(state, t_s, set_points, t0_s, dt_s, n_full, h_full, h_last, const
     last_row = set_points.shape[0] - 1
     row = 0
     n = n_full + (1 if h_last > 0.0 else 0)
+    # the chambers' decay over half a substep, for the full substeps (the last may differ)
+    up_h, down_h = math.exp(-0.5 * h_full / inflate), math.exp(-0.5 * h_full / deflate)
     for step in range(n):
-        h = h_full if step < n_full else h_last
+        h = h_full
+        if step == n_full:
+            h = h_last
+            up_h, down_h = math.exp(-0.5 * h / inflate), math.exp(-0.5 * h / deflate)
         if dt_s > 0.0:
             row = min(max(int((t_s - t0_s) / dt_s + 1e-9), 0), last_row)
         c1, c2, c3 = set_points[row, 0], set_points[row, 1], set_points[row, 2]
-        up_h = math.exp(-0.5 * h / inflate)
-        down_h = math.exp(-0.5 * h / deflate)
         f1 = up_h if c1 > p1 else down_h
         f2 = up_h if c2 > p2 else down_h
         f3 = up_h if c3 > p3 else down_h

@@ -203,10 +203,8 @@ class FusionCore:
                 if name == "accel" and cfg.std_per_excess_rad_per_mps2 > 0.0:
                     # the IMUs feel more than gravity: the accelerometer angle is worth less
                     extra = cfg.std_per_excess_rad_per_mps2 * value[3]
-                    rows.append(Row(name, value[component], index, r_var + extra * extra,
-                                    cfg.gate_nis))
-                else:
-                    rows.append(Row(name, value[component], index, r_var, cfg.gate_nis))
+                    r_var += extra * extra
+                rows.append(Row(name, value[component], index, r_var, cfg.gate_nis))
         return rows, missing, newest
 
     def _start_from(self, est: Estimator, rows: list[Row]) -> None:
