@@ -32,6 +32,7 @@ bend from the gravity directions of consecutive IMUs (tilt chain, mount yaw unkn
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Iterable
@@ -40,7 +41,7 @@ import msgspec
 import numpy as np
 
 from analysis.chain_baselines import accel_baseline
-from analysis.chain_pipeline import StampOrderedFeed, WorldPiece, world_pieces
+from analysis.chain_pipeline import StampOrderedFeed, WorldPiece, WorldPieces, world_pieces
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
 from services.runtime.robot_file import Robot
 from sim.chain_plant import tip_positions_m
@@ -258,8 +259,13 @@ def evaluate_chain(scenario: ChainScenario | str, *, settings: ChainFusionSettin
     if isinstance(scenario, str):
         scenario = chain_scenario_named(scenario)
     settings = settings or default_settings(scenario)
-    pieces = ([WorldPiece(run, math.inf)] if run is not None
-              else world_pieces(scenario, pipeline=pipeline))
+    sparse = _ticks(scenario)[::BASELINE_EVERY]
+    after = (functools.partial(baseline_estimates, scenario, sparse=sparse,
+                               calibration_s=settings.calibration_s) if baselines else None)
+    if run is not None:
+        pieces: Iterable[WorldPiece] = [WorldPiece(run, math.inf)]
+    else:   # the baselines in the world process, once it has sent its pieces
+        pieces = world_pieces(scenario, pipeline=pipeline, after=after)
     ticks, q_est, sigma, (spent, cpu), est, run = fuse_pieces(scenario, pieces, settings)
     q_true = _truth_at(ticks, run)
     result = {"scenario": scenario.name, "robot": scenario.robot,
@@ -281,15 +287,20 @@ def evaluate_chain(scenario: ChainScenario | str, *, settings: ChainFusionSettin
         "noise_sigma": est.channel_sigmas(),
         "mount_yaw_deg": np.degrees(est.x[est.iy]).tolist(),
     })
-    if baselines:
-        sparse, sparse_true = ticks[::BASELINE_EVERY], q_true[::BASELINE_EVERY]
-        out = {}
-        if run.wire is not None:
-            out["wires"] = score(scenario, sparse,
-                                 wire_baseline(scenario, run, sparse, settings.calibration_s),
-                                 sparse_true, tip_every=1)
-        out["accel"] = score(scenario, sparse,
-                             accel_baseline(scenario, run, sparse, settings.calibration_s),
-                             sparse_true, tip_every=1)
-        result["baselines"] = out
+    if after is not None:
+        estimates = (pieces.after_result if isinstance(pieces, WorldPieces) else after(run))
+        sparse_true = q_true[::BASELINE_EVERY]
+        result["baselines"] = {kind: score(scenario, sparse, q, sparse_true, tip_every=1)
+                               for kind, q in estimates.items()}
     return result
+
+
+def baseline_estimates(scenario: ChainScenario, run: OpenLoopRun, *, sparse: np.ndarray,
+                       calibration_s: float) -> dict[str, np.ndarray]:
+    """The single-sensor baselines' q (T, 2N) at the ticks ``sparse`` (T,): ``wires`` (when
+    the run has wires) and ``accel``, each with the rest calibration of ``calibration_s``."""
+    out = {}
+    if run.wire is not None:
+        out["wires"] = wire_baseline(scenario, run, sparse, calibration_s)
+    out["accel"] = accel_baseline(scenario, run, sparse, calibration_s)
+    return out

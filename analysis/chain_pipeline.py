@@ -21,6 +21,11 @@ what it has sent so far, as analysis.evaluation pipelines the planar eval. Here:
 ``join_runs`` of the pieces' runs is the run ``simulate`` gives, to the last bit (the pieces
 cross the process boundary as float64 arrays): the truth and the baselines are unchanged.
 
+``after``: work on the whole run that the world process does once it has sent its last piece
+(the fusion is then still catching up, so the world's core has time to spare: the eval's
+single-sensor baselines); its result is ``WorldPieces.after_result`` once the pieces are all
+taken, the same as ``after(join_runs(runs))`` in this process would give.
+
 May import numpy and sim.* (analysis/ may import everything).
 """
 
@@ -29,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +44,7 @@ from sim.chain_scenario import (
     ChainScenario,
     OpenLoopRun,
     OpenLoopWorld,
+    join_runs,
     load_chain_machine_code,
     simulate,
 )
@@ -147,19 +153,40 @@ def _with_promises(world: OpenLoopWorld, stamps_after: tuple[np.ndarray, np.ndar
 
 
 def _world_process(world: OpenLoopWorld, stamps_after: tuple[np.ndarray, np.ndarray],
-                   chunk_s: float, conn) -> None:  # noqa: ANN001 - a Connection
-    """The world's half: every piece as (packed run, complete_until_s), then None."""
+                   chunk_s: float, after: Callable[[OpenLoopRun], object] | None,
+                   conn) -> None:  # noqa: ANN001 - a Connection
+    """The world's half: every piece as (packed run, complete_until_s), the last with
+    math.inf, then ``after`` of the whole run (None without it), then None."""
     try:
+        runs, held = [], None
         for piece in _with_promises(world, stamps_after, chunk_s):
-            conn.send((_pack_run(piece.run), piece.complete_until_s))
+            if held is not None:
+                conn.send((_pack_run(held.run), held.complete_until_s))
+            held = piece
+            runs.append(piece.run)
+        if held is not None:
+            conn.send((_pack_run(held.run), math.inf))
+        conn.send(("after", None if after is None or not runs else after(join_runs(runs))))
         conn.send(None)
     finally:
         conn.close()
 
 
+class WorldPieces:
+    """The world's pieces in order (iterate once), and ``after_result``: ``after`` of the
+    whole run, set once the last piece has been taken (None without ``after``)."""
+
+    def __init__(self, produce: Callable[[WorldPieces], Iterator[WorldPiece]]) -> None:
+        self.after_result: object = None
+        self._pieces = produce(self)  # a generator: nothing runs before the first piece
+
+    def __iter__(self) -> Iterator[WorldPiece]:
+        return self._pieces
+
+
 def world_pieces(scenario: ChainScenario, *, chunk_s: float = CHUNK_S,
                  sample_hz: float | None = None, pipeline: bool | None = None,
-                 ) -> Iterator[WorldPiece]:
+                 after: Callable[[OpenLoopRun], object] | None = None) -> WorldPieces:
     """The open-loop world's pieces in order (the module's docstring), the sensors read.
 
     Pipelined, the world is set up here (sim.chain_scenario.OpenLoopWorld: the plant's
@@ -179,36 +206,48 @@ def world_pieces(scenario: ChainScenario, *, chunk_s: float = CHUNK_S,
     pipeline : bool, optional
         True: a forked process simulates; False: this one, one piece; None: pipelined when
         ``analysis.forked_world.can_fork_world`` says a fork can (two cores, one thread).
+    after : callable, optional
+        ``after(run)`` on the whole run (an OpenLoopRun), in the world process once its
+        pieces are sent (this one's when not pipelined); its result must pickle.
 
     Returns
     -------
-    iterator of WorldPiece
-        The last one's ``complete_until_s`` is math.inf. Raises RuntimeError (its exit code)
-        when the world process failed.
+    WorldPieces
+        The pieces; the last one's ``complete_until_s`` is math.inf. Raises RuntimeError
+        (its exit code) when the world process failed.
     """
     sample_hz = scenario.fusion_rate_hz if sample_hz is None else sample_hz
     if pipeline is None:
         pipeline = can_fork_world()
     if not pipeline:
-        return iter([WorldPiece(simulate(scenario, sample_hz=sample_hz, sensors=True),
-                                math.inf)])
+        return WorldPieces(lambda out: _alone(scenario, sample_hz, after, out))
     world = OpenLoopWorld(scenario, sample_hz=sample_hz, sensors=True)
     load_chain_machine_code()
-    return _received(world, fused_stamps_after(world.suite), chunk_s)
+    stamps = fused_stamps_after(world.suite)
+    return WorldPieces(lambda out: _received(world, stamps, chunk_s, after, out))
 
 
-def _received(world: OpenLoopWorld, stamps: object, chunk_s: float) -> Iterator[WorldPiece]:
-    """The world process's pieces as they arrive; the last one's promise made math.inf."""
-    last = None
-    with forked_world(_world_process, (world, stamps, chunk_s),
+def _alone(scenario: ChainScenario, sample_hz: float,
+           after: Callable[[OpenLoopRun], object] | None,
+           out: WorldPieces) -> Iterator[WorldPiece]:
+    """The world simulated here, as one piece, then its ``after`` result into ``out``."""
+    run = simulate(scenario, sample_hz=sample_hz, sensors=True)
+    yield WorldPiece(run, math.inf)
+    out.after_result = None if after is None else after(run)
+
+
+def _received(world: OpenLoopWorld, stamps: object, chunk_s: float,
+              after: Callable[[OpenLoopRun], object] | None,
+              out: WorldPieces) -> Iterator[WorldPiece]:
+    """The world process's pieces as they arrive, then its ``after`` result into ``out``."""
+    with forked_world(_world_process, (world, stamps, chunk_s, after),
                       "the arm's world process") as receiver:
         while (message := receiver.recv()) is not None:
-            if last is not None:
-                yield last
+            if message[0] == "after":
+                out.after_result = message[1]
+                continue
             packed, complete_until_s = message
-            last = WorldPiece(_unpack_run(packed), complete_until_s)
-    if last is not None:
-        yield WorldPiece(last.run, math.inf)
+            yield WorldPiece(_unpack_run(packed), complete_until_s)
 
 
 class StampOrderedFeed:

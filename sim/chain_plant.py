@@ -28,7 +28,7 @@ step of ``model.chamber_lag.PneumaticLag`` (inflate tau above the pressure, defl
 segment by segment; RK4's stages see the pressure at the substep's start, middle and end, as in
 ``sim.plant``. Sub-steps: ``substeps_for`` divides the 1 ms step by the least whole number that
 keeps h |lambda| <= sim.plant.RK4_STABLE_H_LAMBDA for the chain's fastest pole
-(``fastest_pole_rps``, model.chain_dynamics.linearise at rest over a set of bends).
+(``fastest_pole_rps``: the compiled kernel's linearisation at rest over a set of bends).
 
 Many samples in one compiled loop, the same floats as one call each (tests/test_chain_sim.py):
 ``ChainPlant.advance_through`` advances to a list of times (an open-loop world's events) and
@@ -50,7 +50,7 @@ import numba
 import numpy as np
 
 from model import chain_generated as gen
-from model.chain_dynamics import chamber_allocation, linearise
+from model.chain_dynamics import chamber_allocation
 from model.chain_parameters import ChainParameters, SegmentParameters
 from model.chamber_lag import PneumaticLag
 from sim.plant import RK4_STABLE_H_LAMBDA
@@ -574,16 +574,47 @@ def tip_positions_m(q_rad: np.ndarray, params: ChainParameters) -> np.ndarray:
     return out
 
 
+#: the relative step of ``_linearisation``'s central differences (their error ~ step^2)
+POLE_DIFFERENCE_STEP = 1e-6
+
+
+@numba.njit(cache=True)
+def _linearisation(q, qd, p, seg, gravity, work, step):  # noqa: ANN001
+    """The (4N, 4N) state matrix [[0, I], [d q_ddot/dq, d q_ddot/dq_dot]] of ``_qdd`` at
+    (q, q_dot) under chamber pressures p, by central differences of step (max(1, |x|) step)."""
+    n = q.shape[0]
+    a = np.zeros((2 * n, 2 * n))
+    plus, minus = np.empty(n), np.empty(n)
+    for c in range(2 * n):
+        x = np.concatenate((q, qd))
+        h = step * max(1.0, abs(x[c]))
+        x[c] += h
+        _qdd(x[:n].copy(), x[n:].copy(), p.copy(), seg, gravity, work, plus)
+        x[c] -= 2.0 * h
+        _qdd(x[:n].copy(), x[n:].copy(), p.copy(), seg, gravity, work, minus)
+        for r in range(n):
+            a[n + r, c] = (plus[r] - minus[r]) / (2.0 * h)
+    for r in range(n):
+        a[r, n + r] = 1.0
+    return a
+
+
 def fastest_pole_rps(params: ChainParameters) -> float:
-    """The largest |lambda| [1/s] of the chain's linearisation (model.chain_dynamics.linearise)
-    at rest (q_dot = 0, no pressure) with every segment bent by POLE_BENDS_RAD toward
-    POLE_DIRECTIONS_RAD (the straight pose included)."""
+    """The largest |lambda| [1/s] of the chain's linearisation at rest (q_dot = 0, no
+    pressure) with every segment bent by POLE_BENDS_RAD toward POLE_DIRECTIONS_RAD (the
+    straight pose included): the compiled kernel's Jacobian by central differences
+    (``_linearisation``), model.chain_dynamics.linearise's to ~1e-8 relative
+    (tests/test_chain_sim.py), at a fraction of its cost."""
     n = params.n_segments
+    seg = segment_constants(params, (PneumaticLag(),) * n)
+    gravity = np.asarray(params.gravity_mps2, dtype=float)
+    work = _work_arrays(n)
     fastest = 0.0
     for bend in POLE_BENDS_RAD:
         for direction in POLE_DIRECTIONS_RAD if bend > 0.0 else (0.0,):
             q = np.tile([bend * math.cos(direction), bend * math.sin(direction)], n)
-            a, _ = linearise(q, np.zeros(2 * n), np.zeros((n, 3)), params)
+            a = _linearisation(q, np.zeros(2 * n), np.zeros(3 * n), seg, gravity, work,
+                               POLE_DIFFERENCE_STEP)
             fastest = max(fastest, float(np.max(np.abs(np.linalg.eigvals(a)))))
     return fastest
 

@@ -52,6 +52,29 @@ def test_the_forked_world_is_simulate_to_the_bit(scenario):
     assert len(alone) == 1 and alone[0].complete_until_s == math.inf
 
 
+def _after(run):
+    """A result of the whole run that the world process computes: its readings' stamps and
+    the last state (the pipe must bring back what the run gave there)."""
+    return {"stamps": np.array([r.t_stamp_s for r in run.imu if r is not None]),
+            "q_end": run.q_rad[-1].copy(), "samples": int(run.t_s.size)}
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_the_world_process_works_on_the_whole_run_after_its_pieces(scenario, pipeline):
+    """``after`` of the whole run comes back once the pieces are all taken (not before),
+    equal to after(simulate(...)) in this process, forked or not."""
+    pieces = world_pieces(scenario, chunk_s=0.4, pipeline=pipeline, after=_after)
+    assert pieces.after_result is None
+    taken = list(pieces)
+    assert taken[-1].complete_until_s == math.inf
+    whole = _after(simulate(scenario, sample_hz=scenario.fusion_rate_hz, sensors=True))
+    got = pieces.after_result
+    assert got["samples"] == whole["samples"] == sum(p.run.t_s.size for p in taken)
+    np.testing.assert_array_equal(got["stamps"], whole["stamps"])
+    np.testing.assert_array_equal(got["q_end"], whole["q_end"])
+    assert world_pieces(scenario, pipeline=pipeline).after_result is None
+
+
 def test_the_feed_hands_on_readings_in_run_estimators_order(scenario):
     """Tick by tick, the feed over the forked pieces against chain_eval._readings' sorted
     events taken while their stamp is at or before the tick: the same readings, in the same

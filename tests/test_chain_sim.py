@@ -20,7 +20,10 @@ from model.parameters import NOMINAL
 from schemas.config_files import ConfigError
 from services.runtime.robot_file import load_robot
 from sim.chain_plant import (
+    POLE_BENDS_RAD,
+    POLE_DIRECTIONS_RAD,
     ChainPlant,
+    fastest_pole_rps,
     kernel_qdd,
     segment_constants,
     substeps_for,
@@ -165,6 +168,26 @@ def test_every_chamber_takes_the_exact_asymmetric_lag_of_its_segment():
                              for lag, row, c in zip(lags, expected, command, strict=True)])
         np.testing.assert_allclose(plant.pressure_pa, expected, rtol=1e-12, atol=1e-6)
     np.testing.assert_array_equal(plant.command_pa, command)
+
+
+def _fastest_pole_by_the_model(params: ChainParameters) -> float:
+    """fastest_pole_rps's definition with model.chain_dynamics.linearise (the reference)."""
+    n, fastest = params.n_segments, 0.0
+    for bend in POLE_BENDS_RAD:
+        for direction in POLE_DIRECTIONS_RAD if bend > 0.0 else (0.0,):
+            q = np.tile([bend * math.cos(direction), bend * math.sin(direction)], n)
+            a, _ = cd.linearise(q, np.zeros(2 * n), np.zeros((n, 3)), params)
+            fastest = max(fastest, float(np.max(np.abs(np.linalg.eigvals(a)))))
+    return fastest
+
+
+@pytest.mark.parametrize("params", [chain(1), chain(3), chain(2, damping_nms_per_rad=275.0),
+                                    varied_chain(4)], ids=["1", "3", "stiff2", "varied4"])
+def test_the_fastest_pole_is_the_models(params):
+    """The compiled kernel's central-difference linearisation gives the fastest pole of
+    model.chain_dynamics.linearise's, to 1e-6 relative, soft and stiff."""
+    assert fastest_pole_rps(params) == pytest.approx(_fastest_pole_by_the_model(params),
+                                                     rel=1e-6)
 
 
 def test_a_stiff_chain_is_substepped_and_stays_finite():
