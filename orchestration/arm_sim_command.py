@@ -1,10 +1,12 @@
 """``softfuse sim --robot-file FILE|NAME``: an arm of several segments, running as processes.
 
 On hosts.toml's ``sim`` host (its router, its Zenoh settings, its restart policy): the
-simulated arm (``chain_world``: a scenario of sim/scenarios_arm.toml, its wires and set
-points on the arm's keys, its truth on ``sim/chain_truth``), the arm's IMUs (``chain_imu``:
-the N + 1 BNO055 drivers behind the TCA9548A's, on emulated chips that follow the truth:
-sim.rigs.chain_imu), the arm's fusion
+simulated arm (``chain_world``: a scenario of sim/scenarios_arm.toml, its set points on the
+arm's keys, its truth on ``sim/chain_truth``), the arm's IMUs (``chain_imu``: the N + 1 BNO055
+drivers behind the TCA9548A's, on emulated chips that follow the truth: sim.rigs.chain_imu),
+the arm's wires (``chain_wire``: the ADS1263 driver scanning the 3 N wires on an emulated chip
+whose inputs follow the truth: sim.rigs.chain_wire; none for a scenario without wires), the
+arm's fusion
 (``chain_fusion``: the robot file's chain EKF, on ``chain/estimate``) and, for a closed-loop
 scenario, its controller (``chain_lqg``: the tip toward ``chain/reference``, which the world
 plays), each its own process under the supervisor, as ``softfuse sim`` runs the planar robot.
@@ -12,9 +14,11 @@ This process watches the keys and, at the end, scores the estimates against the 
 ``softfuse eval --robot-file`` scores its own (``analysis.chain_eval.score``: per segment the
 bend and direction RMSE and the bend's 2 sigma coverage after the scenario's settle time, the
 tip's RMSE) and, closed loop, the true tip against the reference (``tip_tracking_rmse_mm``).
+It also counts the ``segment/{j}/wire`` messages per segment (``wire_messages``) and those
+among them with a raw code 0 (``wire_messages_without_codes``: no ADC behind them).
 
-Not yet: the arm's sensor and valve services behind their drivers (closed loop, the commands
-reach the simulated arm without a valve service's safety logic).
+Not yet here: the valve services per segment (closed loop, the commands reach the simulated arm
+without a valve service's safety logic; tests/test_multihost.py runs them on their own hosts).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from schemas import (
     ChainEstimate,
     ChainReference,
     Health,
+    SegmentWires,
     SimChainTruth,
     keys,
 )
@@ -67,6 +72,8 @@ class ArmObserver:
         self.truth_tip: dict[int, tuple[float, float, float]] = {}  # t_ns -> the true tip
         self.reference_tip: dict[int, tuple[float, float, float]] = {}  # t_ns -> its reference
         self.health: dict[str, Health] = {}  # the newest of each service
+        self.wire_messages: dict[int, int] = {}  # segment j -> segment/{j}/wire messages
+        self.wire_messages_without_codes = 0  # of those, with a raw code 0 (no ADC)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         m = decoded_or_counted(self, sample)
@@ -86,6 +93,9 @@ class ArmObserver:
                 self.reference_tip[m.t_ns] = m.tip_position_m
             elif isinstance(m, Health):
                 self.health[m.service] = m
+            elif isinstance(m, SegmentWires):
+                self.wire_messages[m.segment] = self.wire_messages.get(m.segment, 0) + 1
+                self.wire_messages_without_codes += 0 in m.raw_codes
             elif isinstance(m, ChainEstimate):
                 self.est_t.append(t)
                 self.est_q.append([c for s in m.segments for c in (s.bend_x_rad, s.bend_y_rad)])
@@ -150,14 +160,17 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
     world = {"scenario": scenario.name,
              **({"scenarios_file": str(scenarios_file)} if scenarios_file else {})}
     closed_loop = scenario.input == "tip"
-    params = {"chain_world": {**world, "imu_source": "service"},
+    wires = "service" if scenario.wires else "world"  # no wires: chain_wire has none to read
+    params = {"chain_world": {**world, "imu_source": "service", "wire_source": wires},
               "chain_imu": {"robot_file": str(robot_file)},
+              **({"chain_wire": {"robot_file": str(robot_file)}} if scenario.wires else {}),
               "chain_fusion": {"robot_file": str(robot_file),
                                "estimate_rate_hz": scenario.control_rate_hz}}
     if closed_loop:
         params["chain_lqg"] = {"robot_file": str(robot_file), "controller": {
             "control_rate_hz": scenario.control_rate_hz, "p_max_psi": scenario.p_max_psi}}
-    # every process's emulated devices are the arm's (chain_imu's chips follow its truth)
+    # every process's emulated devices are the arm's (chain_imu's and chain_wire's chips
+    # follow its truth)
     emulation = {"arm_scenario": scenario.name,
                  **({"scenarios_file": str(scenarios_file)} if scenarios_file else {})}
     spec = msgspec.structs.replace(sim_host, services=list(params), emulated=True,
@@ -174,7 +187,7 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
             subs = [session.declare_subscriber(keys.full_key(deployment.robot, key),
                                                observer.on_sample)
                     for key in (keys.CHAIN_ESTIMATE, keys.SIM_CHAIN_TRUTH, keys.CHAIN_REFERENCE,
-                                "health/*")]
+                                "health/*", "segment/*/wire")]
             next_print = time.monotonic() + 2.0
             try:
                 while not supervisor.stop.wait(0.05):
@@ -200,9 +213,12 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
               "decode_errors": observer.undecodable,
               "restarts": {c.name: c.restarts for c in supervisor.children if c.restarts},
               # each service's counters in its last Health (chain_fusion: dropped, partial and
-              # late samples per sensor; chain_imu: read errors and rejected frames)
+              # late samples per sensor; chain_imu: read errors and rejected frames;
+              # chain_wire: failed scans)
               "counters": {name: dict(h.counters) for name, h in sorted(observer.health.items())
                            if h.counters},
+              "wire_messages": {str(j): n for j, n in sorted(observer.wire_messages.items())},
+              "wire_messages_without_codes": observer.wire_messages_without_codes,
               **(result or {"segments": None, "tip_rmse_mm": None})}
     if closed_loop:
         report["tip_tracking_rmse_mm"] = observer.tracking_rmse_mm(scenario.settle_s,

@@ -13,6 +13,7 @@ SERVICES: dict[str, str] = {
     "imu": "services.imu.service",
     "chain_imu": "services.imu.chain_service",
     "wire": "services.wire.service",
+    "chain_wire": "services.wire.chain_service",
     "valves": "services.valves.service",
     "mocap": "services.mocap.service",
     "lqg": "services.lqg.service",

@@ -12,7 +12,10 @@ the first), as ``analysis.chain_closed_loop`` does on simulated time. Published:
   one ``t_ns``: the round's stamp, which carries the scenario's jitter and host offset), unless
   ``imu_source = "service"``: then the chain_imu service reads them through its drivers from
   emulated chips that follow ``sim/chain_truth`` (sim.rigs.chain_imu), as softfuse sim runs it;
-* every wire reading as ``segment/{j}/wire`` (``raw_codes`` 0: no ADC in between);
+* every wire reading as ``segment/{j}/wire`` (``raw_codes`` 0: no ADC in between), unless
+  ``wire_source = "service"``: then the chain_wire service reads them through its ADS1263
+  driver from an emulated chip whose inputs follow ``sim/chain_truth`` (sim.rigs.chain_wire),
+  as softfuse sim runs it;
 * the set points the arm follows, at the scenario's control rate, as
   ``segment/{j}/valves/applied`` (open loop the scenario's; closed loop those it holds);
 * closed loop, the tip reference (sim.chain_scenario.tip_reference) as ``chain/reference``, at
@@ -20,11 +23,11 @@ the first), as ``analysis.chain_closed_loop`` does on simulated time. Published:
 * the true state as ``sim/chain_truth`` (bending components, their first two derivatives and
   the tip): open loop at 100 Hz, closed loop at the control rate.
 
-Not yet the arm's wire and valve services: the wires reach the wire as messages, not through
-a driver and its emulator (the IMUs can: ``imu_source``), and closed loop
-the commands reach the arm without a valve service's safety logic in between (there is no
-valve service per segment yet). The experiment's t = 0 is ``start_epoch_s`` on the wall clock
-(0: half a second after the world is set up).
+Closed loop, the commands reach the arm as ``segment/{j}/valves/command`` messages; a valve
+service per segment can sit in between (``publish_applied = false``: it publishes what it wrote).
+The experiment's t = 0 is ``start_epoch_s`` on the wall clock (0: ``start_margin_s`` after every
+reader has subscribed and every chip service, chain_imu and chain_wire when they are the
+sources, reads its chips).
 """
 
 from __future__ import annotations
@@ -70,6 +73,9 @@ class ChainWorldService(Service):
         #: its emulated chips behind a TCA9548A (sim.rigs.chain_imu), which follow
         #: sim/chain_truth
         imu_source: Literal["world", "service"] = "world"
+        #: who publishes the wires: this world, as messages, or the chain_wire service, reading
+        #: its emulated ADS1263 (sim.rigs.chain_wire), whose inputs follow sim/chain_truth
+        wire_source: Literal["world", "service"] = "world"
         #: publish the set points the arm follows on segment/{j}/valves/applied (false when
         #: each segment has a valve service of its own, which publishes what it wrote there)
         publish_applied: bool = True
@@ -101,17 +107,20 @@ class ChainWorldService(Service):
                 node.subscribe(keys.segment_valves(j, "command"), self._on_command)
         self.devices = ["base", *(f"end{j}" for j in range(1, self.n + 1))]
         self.imus = [node.publisher(keys.imu_raw(d), ImuRaw) for d in self.devices]
-        self.wires = [node.publisher(keys.segment_wire(j), SegmentWires)
-                      for j in range(1, self.n + 1)]
+        self.wires = ([] if params.wire_source == "service" else
+                      [node.publisher(keys.segment_wire(j), SegmentWires)
+                       for j in range(1, self.n + 1)])
         self.valves = [node.publisher(keys.segment_valves(j, "applied"), PressureCommand)
                        for j in range(1, self.n + 1)]
         self.truth = node.publisher(keys.SIM_CHAIN_TRUTH, SimChainTruth)
         self.events: queue.Queue = queue.Queue(maxsize=8)
-        self.imus_reading = threading.Event()  # the chain_imu service reads its chips
-        if params.imu_source == "service":
-            node.subscribe(keys.health("chain_imu"), self._on_health)
-        else:
-            self.imus_reading.set()
+        #: the services that read their chips for this world (chain_imu, chain_wire): set once
+        #: their Health shows a read (a failed one: before t = 0 the chips have no sample)
+        self.chips_reading = {name: threading.Event() for name, source in
+                              (("chain_imu", params.imu_source),
+                               ("chain_wire", params.wire_source)) if source == "service"}
+        for name in self.chips_reading:
+            node.subscribe(keys.health(name), self._on_health)
 
     def _on_command(self, key: str, m: PressureCommand) -> None:
         j = keys.segment_of(keys.relative_key(key))
@@ -131,7 +140,9 @@ class ChainWorldService(Service):
                 return
             events = ([] if self.params.imu_source == "service" else
                       [(r.t_stamp_s, 0, "imu", r) for r in piece.imu or [] if r is not None])
-            events += [(r.t_stamp_s, 1, "wire", r) for r in piece.wire or [] if r is not None]
+            if self.params.wire_source == "world":
+                events += [(r.t_stamp_s, 1, "wire", r) for r in piece.wire or []
+                           if r is not None]
             true_chain = self.true_robot.chain
             events += [(t, 3, "truth", (q, qd, dynamics(q, qd, p, true_chain))) for t, q, qd, p
                        in zip(piece.t_s, piece.q_rad, piece.qd_rad_per_s, piece.pressure_pa,
@@ -205,17 +216,18 @@ class ChainWorldService(Service):
         if self.params.start_epoch_s:
             return self.params.start_epoch_s
         readers = [*self.wires, *(self.valves if self.params.publish_applied else []),
-                   *([self.truth] if self.params.imu_source == "service" else []),
+                   *([self.truth] if self.chips_reading else []),
                    *([self.reference] if self.closed_loop else [])]
         deadline = time.monotonic() + self.params.readers_timeout_s
-        while not (all(p.matched for p in readers) and self.imus_reading.is_set()):
+        while not (all(p.matched for p in readers)
+                   and all(e.is_set() for e in self.chips_reading.values())):
             if self.node.stop.wait(0.05) or time.monotonic() >= deadline:
                 break
         return time.time() + self.params.start_margin_s
 
     def _on_health(self, _key: str, m: Health) -> None:
-        if m.service == "chain_imu" and m.counters.get("read_errors", 0) > 0:
-            self.imus_reading.set()
+        if m.service in self.chips_reading and m.counters.get("read_errors", 0) > 0:
+            self.chips_reading[m.service].set()
 
     def _run_closed_loop(self) -> None:
         """The plant advanced to each event under the held set points, as it comes."""
@@ -230,8 +242,9 @@ class ChainWorldService(Service):
                                  s.duration_s, s.seed, plant.params)
         steps = int(s.duration_s * s.control_rate_hz + 1e-9) + 1
         events = [(k / s.control_rate_hz, 2, "control", k, None) for k in range(steps)]
-        sensors = (("wire", suite.wire),) if self.params.imu_source == "service" else (
-            ("imu", suite.imu), ("wire", suite.wire))
+        sensors = tuple((kind, model) for kind, model, source in (
+            ("imu", suite.imu, self.params.imu_source),
+            ("wire", suite.wire, self.params.wire_source)) if source == "world")
         for order, (kind, model) in enumerate(sensors):
             if model is not None:
                 events += [(model.stream.time_s(k), order, kind, k, model)

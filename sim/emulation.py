@@ -5,8 +5,11 @@ the rigs of ``sim.rigs``: the imu service gets two BNO055 emulators on an I2C bu
 wire service an ADS1263 whose wipers follow the plant, the valves an MCP4728 (whose outputs set
 the simulated regulators on ``sim/regulators``) and an ADS1263 reading the monitor outputs, the
 mocap service a NatNet server on loopback. Every rig reads ``sim/truth`` through the scenario's
-sensor error models, as ``softfuse eval`` does. The host's clock error of the scenario
-(``timing.clock_offset_s``) becomes the process's clock offset.
+sensor error models, as ``softfuse eval`` does. With ``arm_scenario`` the devices are an arm's:
+chain_imu gets its N + 1 BNO055s behind a TCA9548A (sim.rigs.chain_imu), chain_wire an ADS1263
+whose inputs carry its 3 N wires (sim.rigs.chain_wire), both following ``sim/chain_truth``
+through the arm scenario's error models, as ``softfuse eval --robot-file`` does. The host's
+clock error of the scenario (``timing.clock_offset_s``) becomes the process's clock offset.
 
 ``python -m sim.emulated_host`` installs these devices and then runs the service (what
 ``softfuse sim`` starts for every process of its host).
@@ -29,7 +32,7 @@ from sim.sensors import SENSOR_HOST
 #: host of the sensor it reads, as the sensor models have it (the valves read the pressures)
 SERVICE_HOST = {service: SENSOR_HOST[sensor] for service, sensor in
                 (("imu", "imu"), ("wire", "wire"), ("valves", "pressure"), ("mocap", "mocap"),
-                 ("chain_imu", "imu"))}
+                 ("chain_imu", "imu"), ("chain_wire", "wire"))}
 
 
 class EmulationSettings(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -92,6 +95,14 @@ class EmulatedDevices(Devices):
             self.node.subscribe(keys.SIM_TRUTH, self._truth.on_truth)
         return self._truth
 
+    def _chain_truth_follower(self):  # noqa: ANN202
+        """A sim.rigs.chain_imu.ChainTruthFollower subscribed to ``sim/chain_truth``."""
+        from sim.rigs.chain_imu import ChainTruthFollower
+
+        follower = ChainTruthFollower(self.settings.start_epoch_s)
+        self.node.subscribe(keys.SIM_CHAIN_TRUTH, follower.on_truth)
+        return follower
+
     def _valves(self):  # noqa: ANN202
         from sim.rigs.valves import ValveRig
 
@@ -111,11 +122,10 @@ class EmulatedDevices(Devices):
         if path != EMULATED:
             return super().i2c(path)
         if self.service == "chain_imu":
-            from sim.rigs.chain_imu import ChainImuRig, ChainTruthFollower
+            from sim.rigs.chain_imu import ChainImuRig
 
-            follower = ChainTruthFollower(self.settings.start_epoch_s)
-            self.node.subscribe(keys.SIM_CHAIN_TRUTH, follower.on_truth)
-            return ChainImuRig(self.arm, follower, self.settings.scenarios_file or None).bus
+            return ChainImuRig(self.arm, self._chain_truth_follower(),
+                               self.settings.scenarios_file or None).bus
         if self.service == "imu":
             from sim.rigs.imu import ImuRig
 
@@ -133,13 +143,20 @@ class EmulatedDevices(Devices):
 
             self._wire_rig = WireRig(self.scenario, self._truth_follower(), self.params.stroke_m)
             return RefreshingSpi(self._wire_rig)
+        if self.service == "chain_wire":
+            from sim.rigs.chain_wire import ChainWireRig
+
+            p = self.params
+            self._wire_rig = ChainWireRig(self.arm, self._chain_truth_follower(), p.stroke_m,
+                                          p.inputs, self.settings.scenarios_file or None)
+            return self._wire_rig.adc  # spidev-like itself: xfer2, and its lines
         if self.service == "valves":
             return self._valves().spi
         return super().spi(path)
 
     def _emulated_adc(self):  # noqa: ANN202
         """The emulated ADS1263 this process's SPI bus carries (its board brings its lines)."""
-        rig = self._wire_rig if self.service == "wire" else self._valve_rig
+        rig = self._wire_rig if self.service in ("wire", "chain_wire") else self._valve_rig
         return rig.adc if rig is not None else None
 
     def _adc_line(self, chip: str, pin: int):  # noqa: ANN202

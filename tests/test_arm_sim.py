@@ -14,8 +14,9 @@ from orchestration.hosts import default_hosts_text
 
 @pytest.mark.timeout(180)
 def test_softfuse_sim_runs_an_arm_and_scores_it_against_its_truth(tmp_path):
-    """arm3_open's first 12 s through the router: chain_world publishes the arm's sensors and
-    truth, chain_fusion estimates; every segment within issue 17's targets."""
+    """arm3_open's first 12 s through the router: chain_world publishes the arm's set points
+    and truth, chain_imu and chain_wire read the IMUs and the wires through their drivers on
+    emulated chips, chain_fusion estimates; every segment within issue 17's targets."""
     hosts = tmp_path / "hosts.toml"
     port = free_port()
     hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
@@ -41,6 +42,12 @@ def test_softfuse_sim_runs_an_arm_and_scores_it_against_its_truth(tmp_path):
     # bends stayed within 0.25 deg)
     assert r["counters"]["chain_fusion"]["calibration_without_imus"] == 0
     assert r["tip_rmse_mm"] <= 3.0, r
+    # the wires came through chain_wire's ADS1263 (the world publishes none): every segment's,
+    # at most of its 100 Hz, each with its raw codes
+    assert "read_errors" in r["counters"]["chain_wire"], r["counters"]
+    assert sorted(r["wire_messages"]) == ["1", "2", "3"], r
+    assert all(n >= 0.8 * 100 * 12 for n in r["wire_messages"].values()), r
+    assert r["wire_messages_without_codes"] == 0, r
 
 
 @pytest.mark.timeout(240)
