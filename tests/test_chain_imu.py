@@ -64,3 +64,31 @@ def test_the_drivers_read_through_the_switch_what_the_arms_imu_model_gives():
         assert frame.gyro_rps == pytest.approx(expected.gyro_rps[i], abs=GYRO_LSB_RPS)
     # the end IMUs do not read alike: each is its own chip on its own place
     assert len({tuple(f.accel_mps2) for f in frames}) == 4
+
+
+def test_the_arms_chips_stay_powered_across_the_services_restarts(tmp_path):
+    """sim.rigs.chain_imu with a power directory: a restarted chain_imu service's drivers find
+    the N + 1 chips behind the switch as the killed one configured them (no reset); a chip
+    whose state was lost is reset alone; without a folder every process powers them on."""
+    scenario = chain_scenario_named("arm3_open")
+
+    def drivers(rig: ChainImuRig) -> list[Bno055]:
+        mux = Tca9548a(rig.bus, "emulated", 0x70)
+        mux.probe()
+        return [Bno055(mux.channel_bus(c), mux.channel_name(c), a)
+                for c, a in default_placement(4)]
+
+    first = ChainImuRig(scenario, ChainTruthFollower(), power_dir=tmp_path)
+    assert len(configure_all(drivers(first))) == 4  # powered on: reset (650 ms, real time)
+    assert [chip.resets for chip in first.chips] == [1, 1, 1, 1]
+    assert len(list(tmp_path.glob("bno055-*.json"))) == 4  # one state per chip
+    again = ChainImuRig(scenario, ChainTruthFollower(), power_dir=tmp_path)  # restarted
+    assert configure_all(drivers(again)) == []
+    assert [chip.resets for chip in again.chips] == [0, 0, 0, 0]
+    (tmp_path / "bno055-1-0x28.json").unlink()  # end 2's chip lost its power
+    third = ChainImuRig(scenario, ChainTruthFollower(), power_dir=tmp_path)
+    reset = configure_all(drivers(third))
+    assert [imu.address for imu in reset] == [0x28] and reset[0].bus_name.endswith("1")
+    assert [chip.resets for chip in third.chips] == [0, 0, 1, 0]
+    fresh = ChainImuRig(scenario, ChainTruthFollower())
+    assert len(configure_all(drivers(fresh))) == 4

@@ -12,19 +12,21 @@ When a chip's data are read (ACC_DATA on page 0), every chip is given the sample
 IMU model (sim.chain_sensors.ChainImuModel, seeded as ``softfuse eval --robot-file``'s) for
 the newest ``sim/chain_truth`` extrapolated to the read time (``ChainTruthFollower``), sample
 index k on the world's clock (one model sample feeds every chip; the same k, the same errors
-as the evaluation's); a dropped model sample makes the read fail as a NACK does.
+as the evaluation's); a dropped model sample makes the read fail as a NACK does. Each chip is
+attached as a ``sim.rigs.powered_bno055.PoweredBno055`` (the planar rig's too): given a
+``power_dir``, the chips keep their registers there (``bno055-{channel}-0xNN.json``) across the
+chain_imu service's restarts, as real chips keep them while they have power.
 """
 
 from __future__ import annotations
 
-import errno
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
-from drivers.bno055 import ACC_DATA
 from schemas import SimChainTruth
 from services.imu.chain_service import default_placement
 from sim.chain_scenario import ChainScenario
@@ -32,6 +34,7 @@ from sim.chain_sensors import ChainImuModel, ChainTrueState, chain_stream_rng
 from sim.devices.bno055 import Bno055Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
 from sim.devices.tca9548a import Tca9548aEmulator
+from sim.rigs.powered_bno055 import PoweredBno055, power_file
 
 #: the longest extrapolation of a truth sample [s] (the world publishes at 100 Hz)
 MAX_EXTRAPOLATION_S = 0.05
@@ -68,22 +71,6 @@ class ChainTruthFollower:
                               qd + qdd * dt, qdd, np.zeros((len(m.segments), 3)))
 
 
-class _RefreshedChip:
-    """A BNO055 emulator whose data read first asks the rig for the current sample."""
-
-    def __init__(self, chip: Bno055Emulator, refresh) -> None:  # noqa: ANN001
-        self.chip = chip
-        self.refresh = refresh
-
-    def write(self, register: int, data: list[int]) -> None:
-        self.chip.write(register, data)
-
-    def read(self, register: int, length: int) -> list[int]:
-        if register == ACC_DATA and self.chip.page == 0 and not self.refresh():
-            raise OSError(errno.EREMOTEIO, "Remote I/O error (simulated drop)")
-        return self.chip.read(register, length)
-
-
 class ChainImuRig:
     """The arm's IMU chips behind a TCA9548A on one emulated bus (``bus``).
 
@@ -96,10 +83,13 @@ class ChainImuRig:
         The scenario file (for a robot given by a relative path).
     clock : callable
         The wall clock [s since the epoch] a read happens at (a test's own, to hold it).
+    power_dir : Path, optional
+        Where the chips keep their registers across processes (None: powered on afresh).
     """
 
     def __init__(self, scenario: ChainScenario, truth: ChainTruthFollower,
-                 source: str | None = None, clock: Callable[[], float] = time.time) -> None:
+                 source: str | None = None, clock: Callable[[], float] = time.time,
+                 power_dir: Path | None = None) -> None:
         self.clock = clock
         chain = scenario.true_robot(source).chain
         self.model = ChainImuModel(scenario.imu, scenario.timing, scenario.duration_s, chain,
@@ -111,7 +101,9 @@ class ChainImuRig:
         self.chips = []
         for channel, address in default_placement(chain.n_segments + 1):
             chip = Bno055Emulator(nack_reset_write=True)
-            self.mux.channels[channel].attach(address, _RefreshedChip(chip, self._refresh))
+            kept_at = power_file(power_dir, f"{channel}-0x{address:02x}")
+            self.mux.channels[channel].attach(address,
+                                              PoweredBno055(chip, self._refresh, kept_at))
             self.chips.append(chip)
         self._k = -1
         self._ok = True
