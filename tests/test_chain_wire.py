@@ -19,7 +19,8 @@ from schemas import SegmentTruth, SegmentWires, SimChainTruth, encode, keys
 from schemas.config_files import ConfigError
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
-from services.wire.chain_service import check_scan_fits, wire_inputs
+from services.wire.chain_service import wire_inputs
+from services.wire.scan_timing import check_scan_fits
 from sim.chain_scenario import chain_scenario_named
 from sim.chain_sensors import ChainTrueState, ChainWireModel, chain_stream_rng
 from sim.rigs.chain_imu import ChainTruthFollower
@@ -125,13 +126,13 @@ def test_a_rate_the_scan_does_not_fit_names_the_max_rate_and_the_data_rate_neede
 
 # ---- the service as a process ----------------------------------------------------------------
 
-def _run(endpoint: str, *sets: str) -> tuple[int, str]:
-    """``softfuse run chain_wire`` with ``--set`` each of sets, to its exit: (code, output)."""
+def _run(endpoint: str, *sets: str, service: str = "chain_wire") -> tuple[int, str]:
+    """``softfuse run SERVICE`` with ``--set`` each of sets, to its exit: (code, output)."""
     router = _spawn("router", "--listen", endpoint)
     try:
         assert wait_for_tcp(endpoint, 10.0, threading.Event())
         flags = [item for s in sets for item in ("--set", s)]
-        proc = _spawn("run", "chain_wire", "--robot", ROBOT, "--mode", "client", "--connect",
+        proc = _spawn("run", service, "--robot", ROBOT, "--mode", "client", "--connect",
                       endpoint, *flags)
         out, _ = proc.communicate(timeout=60)
     finally:
@@ -152,6 +153,19 @@ def test_the_service_refuses_a_bad_configuration_naming_the_field(endpoint, tmp_
             (["rate_hz=200.0"], "chain_wire: rate_hz: 200 Hz leaves 5.00 ms"),
             (["data_rate_sps=1000.0"], "data_rate_sps must be one of the ADS1263's")):
         code, out = _run(endpoint, *sets)
+        assert code == 2, out
+        assert "configuration error" in out and says in out, out
+        assert "Traceback" not in out
+
+
+@pytest.mark.timeout(120)
+def test_the_planar_wire_service_checks_its_scan_the_same_way(endpoint):
+    """services.wire.service (two wires) refuses a rate its two mux restarts do not fit, and
+    a data rate the ADS1263 does not have, naming the field (services.wire.scan_timing)."""
+    for sets, says in ((["rate_hz=1000.0"], "wire: rate_hz: 1000 Hz leaves 1.00 ms per scan "
+                                            "but 2 mux restarts"),
+                       (["data_rate_sps=1000.0"], "wire: data_rate_sps: expected one of")):
+        code, out = _run(endpoint, *sets, service="wire")
         assert code == 2, out
         assert "configuration error" in out and says in out, out
         assert "Traceback" not in out

@@ -44,25 +44,17 @@ from __future__ import annotations
 
 import msgspec
 
-from drivers.ads1263 import (
-    AINCOM,
-    DATA_RATES_SPS,
-    FILTERS,
-    Ads1263,
-    Ads1263Wiring,
-    first_conversion_latency_s,
-)
+from drivers.ads1263 import AINCOM, DATA_RATES_SPS, Ads1263, Ads1263Wiring
 from drivers.errors import DeviceError
 from schemas import SegmentWires, keys
 from schemas.config_files import ConfigError
 from services.runtime import Service, run_service
 from services.runtime.robot_file import load_robot
+from services.wire.scan_timing import FILTER, check_scan_fits
 
 #: the ADS1263's analog inputs AIN0..AIN9 (AINCOM, code 0xA, is every wiper's negative input)
 N_INPUTS = 10
 WIRES_PER_SEGMENT = 3
-#: the filter the service configures (the driver's default): its latency decides the scan time
-FILTER = "sinc1"
 
 
 class ChainWireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -132,31 +124,6 @@ def wire_inputs(n_segments: int, inputs: list[int], source: str) -> list[int]:
         raise ConfigError(source, "inputs", f"expected distinct inputs, got AIN {twice} for "
                           f"more than one wire in {inputs}")
     return list(inputs)
-
-
-def scan_time_s(n_inputs: int, data_rate_sps: float, filter_name: str = FILTER) -> float:
-    """The conversions of one scan of ``n_inputs`` [s]: n t(STDR), each mux change restarting
-    the conversion (datasheet SBAS661C, Table 9-13; SPI traffic not included)."""
-    return n_inputs * first_conversion_latency_s(FILTERS[filter_name],
-                                                 DATA_RATES_SPS.index(data_rate_sps))
-
-
-def check_scan_fits(n_inputs: int, rate_hz: float, data_rate_sps: float, source: str) -> None:
-    """A ConfigError on ``rate_hz`` unless a scan of ``n_inputs`` (``scan_time_s``) fits in
-    1 / rate_hz; it says the highest rate at ``data_rate_sps`` and the data rate the rate
-    needs."""
-    needed_s = scan_time_s(n_inputs, data_rate_sps)
-    if needed_s <= 1.0 / rate_hz:
-        return
-    fitting = [dr for dr in DATA_RATES_SPS if scan_time_s(n_inputs, dr) <= 1.0 / rate_hz]
-    remedy = (f"data_rate_sps = {fitting[0]:g} or faster fits {rate_hz:g} Hz" if fitting else
-              f"no data rate fits {rate_hz:g} Hz (at most "
-              f"{1.0 / scan_time_s(n_inputs, DATA_RATES_SPS[-1]):.0f} Hz at "
-              f"{DATA_RATES_SPS[-1]:g} SPS)")
-    raise ConfigError(source, "rate_hz", f"{rate_hz:g} Hz leaves {1e3 / rate_hz:.2f} ms per "
-                      f"scan but {n_inputs} mux restarts at data_rate_sps = {data_rate_sps:g} "
-                      f"take {needed_s * 1e3:.2f} ms: at most {1.0 / needed_s:.1f} Hz at this "
-                      f"data rate; {remedy}")
 
 
 class ChainWireService(Service):

@@ -15,6 +15,7 @@ from model.wire_angle import WireAngleTracker
 from schemas import WireSample, keys
 from services.runtime import Service, run_service
 from services.runtime.calibration_store import KeptCalibration
+from services.wire.scan_timing import FILTER, check_scan_fits
 
 
 class WireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -41,6 +42,7 @@ class WireService(Service):
     def __init__(self, node, params: WireParams) -> None:  # noqa: ANN001
         super().__init__(node, params)
         devices = node.devices
+        check_scan_fits(2, params.rate_hz, params.data_rate_sps, self.NAME)
         self.adc = Ads1263.wired(devices.spi(params.bus), params.bus, params.adc_lines,
                                  devices.gpio_output, devices.gpio_input)
         self.tracker = WireAngleTracker(params.radial_distance_m, params.calibration_s)
@@ -49,7 +51,7 @@ class WireService(Service):
 
     def run(self) -> None:
         p = self.params
-        self.adc.configure(data_rate_sps=p.data_rate_sps)
+        self.adc.configure(data_rate_sps=p.data_rate_sps, filter_name=FILTER)
         inputs = [(p.wire1_input, AINCOM), (p.wire2_input, AINCOM)]
         for _ in self.node.every(p.rate_hz):
             t_ns = self.node.now_ns()
