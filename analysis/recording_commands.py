@@ -41,9 +41,12 @@ def run_import_csv(folder: str, output: str, mount: str | None, rig_file: str | 
 
 
 def run_replay(path: str, fast: bool, estimators: list[str] | None, rig_file: str | None,
-               as_json: bool, speed: float = 1.0, connect: list[str] | None = None) -> int:
+               as_json: bool, speed: float = 1.0, connect: list[str] | None = None,
+               robot_file: str | None = None) -> int:
     from analysis.replay import replay_offline, republish
 
+    if robot_file is not None:
+        return _replay_arm(path, fast, estimators, rig_file, as_json, robot_file)
     if not fast:
         from services.runtime.signals import stop_on_signals
 
@@ -63,6 +66,7 @@ def run_replay(path: str, fast: bool, estimators: list[str] | None, rig_file: st
             return _fail("replay", f"no estimator {name!r} (known: {', '.join(ESTIMATORS)})")
     rig = load_rig(rig_file)
     try:
+        _not_an_arm("replay", path)
         # the peers (complementary filter; VQF when installed) always run offline: they cost
         # a fraction of the fusion's time and say what the estimate is worth
         result = replay_offline(path, rig, estimators, peers=True)
@@ -73,6 +77,94 @@ def run_replay(path: str, fast: bool, estimators: list[str] | None, rig_file: st
         return 0
     _print_replay(path, result)
     return 0
+
+
+def _not_an_arm(command: str, path: str) -> None:
+    """RecordingError if ``path`` is an arm's recording (which needs its robot file)."""
+    from analysis.chain_replay import arm_evidence
+
+    evidence = arm_evidence(path)
+    if evidence is not None:
+        raise RecordingError(f"{path}: an arm's recording ({evidence}): give its robot file, "
+                             f"softfuse {command} --robot-file FILE|NAME (e.g. arm3)")
+
+
+def _arm_robot(robot_file: str):  # noqa: ANN202 - services.runtime.robot_file.Robot
+    """The robot file --robot-file names, from its absolute path (ConfigError if bad)."""
+    from services.runtime.robot_file import load_robot, robot_path
+
+    return load_robot(robot_path(robot_file).resolve())
+
+
+def _replay_arm(path: str, fast: bool, estimators: list[str] | None, rig_file: str | None,
+                as_json: bool, robot_file: str) -> int:
+    """``softfuse replay --fast --robot-file``: analysis.chain_replay.replay_arm."""
+    from analysis.chain_replay import replay_arm
+    from schemas.config_files import ConfigError
+
+    if not fast:
+        return _fail("replay", "--robot-file re-runs the arm's chain fusion offline: add --fast "
+                     "(without it, replay re-publishes every recorded message, an arm's too, "
+                     "and needs no robot file)")
+    if estimators or rig_file:
+        return _fail("replay", "--estimator and --rig are the planar robot's: an arm has one "
+                     "estimator, the chain EKF, and its model is the robot file")
+    try:
+        result = replay_arm(path, _arm_robot(robot_file))
+    except (ConfigError, RecordingError) as exc:
+        return _fail("replay", str(exc))
+    if as_json:
+        print(json.dumps(result.as_json()))
+        return 0
+    _print_arm_replay(result.as_json())
+    return 0
+
+
+#: the arm's estimates and baselines, as the table names them
+_ARM_LABELS = {"replayed": "replayed (offline)", "live": "live chain/estimate",
+               "wires": "wires alone", "accel": "accelerometers alone"}
+
+
+def _number(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _print_arm_replay(r: dict) -> None:
+    """The per-segment table of ``softfuse replay --fast --robot-file``."""
+    print(f"{r['recording']}: {r['robot']} ({r['n_segments']} segments), "
+          f"{r['duration_s']:.1f} s of sensor streams; " + (
+              f"scored against {r['truth']} from {r['settle_s']:g} s" if r["truth"]
+              else r["note"]))
+    replayed = r["replayed"]
+    if replayed is not None:
+        print(f"  replayed at {r['estimate_rate_hz']:.0f} Hz: {replayed['estimates']} estimates, "
+              f"fusion {replayed['estimator_s']:.2f} s ({replayed['real_time_factor']:.0f}x real "
+              f"time; the whole replay {r['real_time_factor_total']:.0f}x)"
+              + ("" if replayed["calibrated"] else "; the rest calibration never ended"))
+    elif "note" in r:
+        print(f"  {r['note']}")
+    sources = {name: r[name] for name in ("replayed", "live") if r[name] is not None}
+    sources.update(r["baselines"])
+    head = ("segment", "source", "bend RMSE [deg]", "direction RMSE [deg]", "2-sigma",
+            "mean sigma [deg]")
+    body = [(str(j + 1), _ARM_LABELS[name], _number(row["bend_rmse_deg"], 3),
+             _number(row["direction_rmse_deg"], 2),
+             _number(row.get("bend_coverage_2sigma"), 2),
+             _number(row.get("mean_bend_sigma_deg"), 3))
+            for j in range(r["n_segments"]) for name, s in sources.items()
+            for row in (s["segments"][j],)]
+    widths = [max(len(row[i]) for row in (head, *body)) for i in range(len(head))]
+    for row in (head, *body):
+        print("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+    if r["truth"]:
+        print("  tip RMSE [mm]: " + ", ".join(f"{_ARM_LABELS[name]} "
+                                              f"{_number(s['tip_rmse_mm'], 2)}"
+                                              for name, s in sources.items()))
+    if r.get("replayed_vs_live_bend_rms_deg"):
+        print("  replayed - live bend, RMS [deg]: " + " ".join(
+            _number(v, 3) for v in r["replayed_vs_live_bend_rms_deg"]))
+    if r.get("baselines_not_run"):
+        print(f"  baselines not run: {r['baselines_not_run']}")
 
 
 _LABELS = {"accel": "accelerometer angle alone", "gyro": "integrated gyro alone",
@@ -179,9 +271,12 @@ def run_sysid(train: list[str], validate: list[str], prior_file: str | None,
     return 0
 
 
-def run_report(source: str, output: str, rig_file: str | None, params_file: str | None) -> int:
+def run_report(source: str, output: str, rig_file: str | None, params_file: str | None,
+               robot_file: str | None = None) -> int:
     from analysis.report import report_eval, report_recording
 
+    if robot_file is not None:
+        return _report_arm(source, output, rig_file, params_file, robot_file)
     rig = load_rig(rig_file)
     joint = None
     if params_file:
@@ -196,8 +291,29 @@ def run_report(source: str, output: str, rig_file: str | None, params_file: str 
         if source.endswith(".json"):
             page = report_eval(source, output)
         else:
+            _not_an_arm("report", source)
             page = report_recording(source, output, rig, joint)
     except (RecordingError, OSError, ValueError, KeyError) as exc:
+        return _fail("report", str(exc))
+    print(f"wrote {page}")
+    return 0
+
+
+def _report_arm(source: str, output: str, rig_file: str | None, params_file: str | None,
+                robot_file: str) -> int:
+    """``softfuse report --robot-file``: analysis.chain_report.report_arm_recording."""
+    from analysis.chain_report import report_arm_recording
+    from schemas.config_files import ConfigError
+
+    if rig_file or params_file:
+        return _fail("report", "--rig and --params are the planar robot's: an arm's model is "
+                     "its robot file")
+    if source.endswith(".json"):
+        return _fail("report", f"{source}: --robot-file reports an arm's recording (MCAP); "
+                     "an eval JSON is reported without it")
+    try:
+        page = report_arm_recording(source, output, _arm_robot(robot_file))
+    except (ConfigError, RecordingError, OSError) as exc:
         return _fail("report", str(exc))
     print(f"wrote {page}")
     return 0

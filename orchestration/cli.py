@@ -189,6 +189,12 @@ def build_parser(describe_services: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--rig", metavar="FILE",
                    help="rig file: mounting and fusion settings (e.g. analysis/rigs/"
                         "imu_hinge.toml, or what softfuse calibrate wrote)")
+    p.add_argument("--robot-file", metavar="FILE|NAME",
+                   help="an arm's recording: its robot file (a path or a name from robots/, "
+                        "e.g. arm3). With --fast, the chain fusion re-run on the recorded "
+                        "sensors and scored per segment (bend, direction, 2-sigma coverage, "
+                        "tip) against sim/chain_truth, beside the recorded chain/estimate and "
+                        "the single-sensor baselines; not with --estimator or --rig")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
     p = sub.add_parser("calibrate", help="identify each IMU's hinge axis from a recording")
@@ -222,6 +228,11 @@ def build_parser(describe_services: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--rig", metavar="FILE", help="rig file, to fuse a recording without "
                    "state/estimate")
     p.add_argument("--params", metavar="FILE", help="softfuse sysid's parameter file for fig 3.6")
+    p.add_argument("--robot-file", metavar="FILE|NAME",
+                   help="an arm's recording: its robot file (a path or a name from robots/): "
+                        "per segment the bend (the replayed and the live estimate, +-2 sigma, "
+                        "against sim/chain_truth), the direction and the errors, and the tip's "
+                        "error; not with --rig or --params")
 
     for name, text in (("reference", "ask the controller for an angle or chamber pressures"),
                        ("estop", "engage (or --rearm) the valves' emergency stop")):
@@ -402,7 +413,7 @@ def _replay(args: argparse.Namespace) -> int:
     from analysis.recording_commands import run_replay
 
     return run_replay(args.recording, args.fast, args.estimator, args.rig, args.json,
-                      args.speed, args.connect)
+                      args.speed, args.connect, args.robot_file)
 
 
 def _reference(args: argparse.Namespace) -> int:
@@ -434,7 +445,7 @@ def _acl(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from analysis.recording_commands import run_report
 
-    return run_report(args.source, args.output, args.rig, args.params)
+    return run_report(args.source, args.output, args.rig, args.params, args.robot_file)
 
 
 def _sysid(args: argparse.Namespace) -> int:
