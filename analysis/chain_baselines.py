@@ -139,6 +139,20 @@ def latest_reading_index(stamps_s: np.ndarray, ticks_s: np.ndarray) -> tuple[np.
     return order, latest
 
 
+def held_where_missing(values: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """``values`` (R, D, 3) in time order with every device's non-finite row (a device out:
+    sim.chain_faults' dropout) replaced by its last finite one, ``before`` (D, 3) where it has
+    had none yet: a single sensor alone can only hold what it last read."""
+    values = np.array(values, dtype=float)
+    finite = np.isfinite(values).all(axis=2)                      # (R, D)
+    if finite.all():
+        return values
+    rows = np.arange(values.shape[0])[:, None]
+    last = np.maximum.accumulate(np.where(finite, rows, -1), axis=0)   # (R, D): -1 none yet
+    held = values[np.maximum(last, 0), np.arange(values.shape[1])[None, :]]
+    return np.where((last >= 0)[:, :, None], held, before[None])
+
+
 def accel_baseline(scenario: ChainScenario, run: OpenLoopRun, ticks: np.ndarray,
                    calibration_s: float) -> np.ndarray:
     """q (T, 2N) [rad] from the accelerometers' gravity directions alone: a tilt chain (the
@@ -177,7 +191,9 @@ def accel_baseline(scenario: ChainScenario, run: OpenLoopRun, ticks: np.ndarray,
     rest = np.mean(resting, axis=0)
     mounts = np.array([smallest_rotation(rest[j], -g_hat) for j in range(n)])
     order, latest = latest_reading_index([r.t_stamp_s for r in rows], ticks)
-    accel = np.array([rows[i].accel_mps2 for i in order], dtype=float).reshape(-1, n + 1, 3)
+    accel = held_where_missing(
+        np.array([rows[i].accel_mps2 for i in order], dtype=float).reshape(-1, n + 1, 3),
+        np.concatenate([-g_hat[None] * np.linalg.norm(g), rest]))
     out = np.zeros((np.asarray(ticks).size, 2 * n))
     # numpy's lstsq default rcond (None): machine epsilon times the larger dimension (3 x 2)
     rcond = float(np.finfo(float).eps) * 3.0

@@ -241,7 +241,7 @@ def _events(scenario: ChainScenario, duration_s: float, plant: ChainPlant,
     if sensors:
         suite = ChainSensorSuite(scenario.imu, scenario.wire if scenario.wires else None,
                                  scenario.mocap, scenario.timing, scenario.duration_s,
-                                 scenario.seed, plant.params)
+                                 scenario.seed, plant.params, scenario.faults)
         for kind in SENSOR_KINDS:
             model = getattr(suite, kind)
             if model is None:

@@ -40,7 +40,7 @@ from collections.abc import Iterable
 import msgspec
 import numpy as np
 
-from analysis.chain_baselines import accel_baseline
+from analysis.chain_baselines import accel_baseline, held_where_missing
 from analysis.chain_pipeline import StampOrderedFeed, WorldPiece, WorldPieces, world_pieces
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
 from services.runtime.robot_file import Robot
@@ -166,12 +166,17 @@ def wire_baseline(scenario: ChainScenario, run: OpenLoopRun, ticks: np.ndarray,
     if not rows:
         raise ValueError(f"{scenario.name}: no wires to invert (wires = false)")
     rest = np.mean([r.lengths_m for r in rows if r.t_stamp_s <= calibration_s], axis=0)
+    latest = _latest(_readings(run), "wire", ticks)
+    readings = [r for r in latest if r is not None]
+    # a segment whose wires are out (NaN: a dropout) holds its last lengths, alone as it is
+    lengths = iter(held_where_missing(np.array([r.lengths_m for r in readings]), rest)
+                   if readings else [])
     out = np.zeros((ticks.size, 2 * robot.chain.n_segments))
-    for k, r in enumerate(_latest(_readings(run), "wire", ticks)):
+    for k, r in enumerate(latest):
         if r is None:
             continue
-        out[k] = np.concatenate([inv @ (r.lengths_m[j] - rest[j])
-                                 for j, inv in enumerate(inverse)])
+        held = next(lengths)
+        out[k] = np.concatenate([inv @ (held[j] - rest[j]) for j, inv in enumerate(inverse)])
     return out
 
 
@@ -282,6 +287,7 @@ def evaluate_chain(scenario: ChainScenario | str, *, settings: ChainFusionSettin
         "linearisations": est.linearisations,
         "counters": {"dropped": dict(est.counters["dropped"]),
                      "partial": dict(est.counters["partial"]), "late": est.counters["late"],
+                     "repeated": dict(est.counters["repeated"]),
                      "calibration_outliers": dict(est.counters["calibration_outliers"]),
                      **est.channel_counts()},
         "noise_sigma": est.channel_sigmas(),

@@ -240,14 +240,23 @@ def _received(world: OpenLoopWorld, stamps: object, chunk_s: float,
               after: Callable[[OpenLoopRun], object] | None,
               out: WorldPieces) -> Iterator[WorldPiece]:
     """The world process's pieces as they arrive, then its ``after`` result into ``out``."""
-    with forked_world(_world_process, (world, stamps, chunk_s, after),
-                      "the arm's world process") as receiver:
-        while (message := receiver.recv()) is not None:
+    what = "the arm's world process"
+    with forked_world(_world_process, (world, stamps, chunk_s, after), what) as receiver:
+        while (message := _received_or_failed(receiver, what)) is not None:
             if message[0] == "after":
                 out.after_result = message[1]
                 continue
             packed, complete_until_s = message
             yield WorldPiece(_unpack_run(packed), complete_until_s)
+
+
+def _received_or_failed(receiver, what: str) -> object:  # noqa: ANN001 - a Connection
+    """The next message; RuntimeError naming ``what`` if the process ended without its last
+    (it failed: its traceback is on stderr above)."""
+    try:
+        return receiver.recv()
+    except EOFError:
+        raise RuntimeError(f"{what} ended before its last piece (see its error above)") from None
 
 
 class StampOrderedFeed:

@@ -27,6 +27,7 @@ from model.chamber_lag import PneumaticLag
 from model.parameters import PSI_TO_PA
 from schemas.config_files import ConfigError, convert_config, read_toml
 from services.runtime.robot_file import Robot, load_robot
+from sim.chain_faults import ChainFault
 from sim.chain_plant import ChainPlant
 from sim.chain_sensors import (
     ChainMocapErrors,
@@ -106,6 +107,8 @@ class ChainScenario(_Strict):
     timing: Timing
     pressure: TwistPattern | None = None
     tip: TipCircle | None = None
+    #: the sensors' faults (sim.chain_faults), none by default
+    faults: tuple[ChainFault, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("duration_s", "fusion_rate_hz", "control_rate_hz", "p_max_psi"):
@@ -168,6 +171,10 @@ def load_chain_scenarios(path: str | Path | None = None) -> dict[str, ChainScena
         scenario = convert_config(dict(merge_tables(defaults, table), name=name), ChainScenario,
                                   source, prefix=f"{name}: ")
         robot = scenario.model_robot(source)
+        for i, fault in enumerate(scenario.faults):
+            if fault.segment is not None and fault.segment > robot.chain.n_segments:
+                raise ConfigError(source, f"{name}: faults[{i}].sensor", f"{robot.name} has "
+                                  f"{robot.chain.n_segments} segments, got {fault.sensor!r}")
         if scenario.pressure is not None and (
                 len(scenario.pressure.amplitude_psi) != robot.chain.n_segments):
             raise ConfigError(source, f"{name}: pressure.amplitude_psi", "expected one "
@@ -340,7 +347,8 @@ class OpenLoopWorld:
                                           self.plant.substep_s)
         self.suite = (ChainSensorSuite(scenario.imu, scenario.wire if scenario.wires else None,
                                        scenario.mocap, scenario.timing, scenario.duration_s,
-                                       scenario.seed, robot.chain) if sensors else None)
+                                       scenario.seed, robot.chain, scenario.faults)
+                      if sensors else None)
         self.models = ({} if self.suite is None else
                        {"imu": self.suite.imu, "wire": self.suite.wire,
                         "mocap": self.suite.mocap})

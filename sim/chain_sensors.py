@@ -3,7 +3,9 @@
 
 The planar sim.sensors in 3-D, with the same error terms (sim.scenario's ImuErrors, WireErrors
 and Timing tables) and the same streams (sim.sensors' sample grid, jitter, host clock offset and
-drops: its ``SampleStream``); the faults of sim.scenario.Fault are not simulated here yet.
+drops: its ``SampleStream``). An arm's faults are per device (sim.chain_faults: one IMU, one
+segment's wires, or all of them, stuck or silent), applied by the IMU and wire models to the
+readings they compute (``FaultWindow``), one by one or many at once alike.
 
 Kinematics, exactly: every segment end's pose T_j = [R_j | p_j], its first time derivative and
 its second come from the chain's compiled recursion (sim.chain_plant.tip_kinematics: the
@@ -51,6 +53,7 @@ import numpy as np
 from model.chain_dynamics import chamber_lengths_m
 from model.chain_parameters import ChainParameters
 from model.chamber_lag import PneumaticLag
+from sim.chain_faults import ChainFault, FaultWindow
 from sim.chain_plant import segment_constants, tip_kinematics, tip_kinematics_many
 from sim.scenario import ImuErrors, Timing, WireErrors
 from sim.sensors import SampleStream
@@ -236,10 +239,12 @@ class ChainImuModel:
     """The N + 1 BNO055s of an arm (base and every segment's end)."""
 
     def __init__(self, spec: ImuErrors, timing: Timing, duration_s: float,
-                 params: ChainParameters, rng: np.random.Generator) -> None:
+                 params: ChainParameters, rng: np.random.Generator,
+                 faults: tuple[ChainFault, ...] = ()) -> None:
         self.spec = spec
         self.kinematics = ChainKinematics(params)
         self.stream = SampleStream("imu", spec.rate_hz, _streams_scenario(duration_s, timing), rng)
+        self.faults = FaultWindow(faults, "imu", self.stream.period_s, params.n_segments)
         count, devices = self.stream.count, params.n_segments + 1
         self.accel_noise = rng.normal(0.0, spec.accel_noise_mps2, (count, devices, 3))
         self.gyro_noise = rng.normal(0.0, spec.gyro_noise_rps, (count, devices, 3))
@@ -258,15 +263,14 @@ class ChainImuModel:
 
     def read(self, k: int, truth: ChainTrueState) -> ChainImuReading | None:
         """Sample k (at true time k / rate_hz = truth.t_s), or None if dropped."""
-        if self.stream.dropped[k]:
-            return None
         accel, gyro = self.kinematics.imu_truth(truth, self.mount)
         scale = 1.0 + self.spec.gyro_scale_error
-        return ChainImuReading(
-            self.stream.stamp_s(k),
-            accel + self.accel_noise[k] + self.accel_spikes[k],
-            scale * gyro + self.bias_rps[k] + self.gyro_noise[k],
-        )
+        accel = (accel + self.accel_noise[k] + self.accel_spikes[k])[None]
+        gyro = (scale * gyro + self.bias_rps[k] + self.gyro_noise[k])[None]
+        silent = self.faults.apply(range(k, k + 1), (accel, gyro))
+        if self.stream.dropped[k] or (silent is not None and silent[0]):
+            return None
+        return ChainImuReading(self.stream.stamp_s(k), accel[0], gyro[0])
 
     def read_all(self, states: ChainTrueStates, first: int = 0) -> list[ChainImuReading | None]:
         """``read(k, state)`` for the samples k = first..first + K - 1 of ``states`` (K), in
@@ -277,8 +281,10 @@ class ChainImuModel:
         accel = accel + self.accel_noise[ks] + self.accel_spikes[ks]
         gyro = (1.0 + self.spec.gyro_scale_error) * gyro + self.bias_rps[ks] + (
             self.gyro_noise[ks])
+        silent = self.faults.apply(range(ks.start, ks.stop), (accel, gyro))
         dropped, stamp = self.stream.dropped, self.stream.stamp_s
-        return [None if dropped[k] else ChainImuReading(stamp(k), accel[i], gyro[i])
+        return [None if dropped[k] or (silent is not None and silent[i])
+                else ChainImuReading(stamp(k), accel[i], gyro[i])
                 for i, k in enumerate(range(ks.start, ks.stop))]
 
 
@@ -286,13 +292,15 @@ class ChainWireModel:
     """Three draw wires per segment at its chambers' angles: lag, backlash, noise."""
 
     def __init__(self, spec: WireErrors, timing: Timing, duration_s: float,
-                 params: ChainParameters, rng: np.random.Generator) -> None:
+                 params: ChainParameters, rng: np.random.Generator,
+                 faults: tuple[ChainFault, ...] = ()) -> None:
         self.spec = spec
         # the wires' geometry: the chambers' at the wire's radius
         self.geometry = msgspec.structs.replace(params, segments=tuple(
             msgspec.structs.replace(s, chamber_radius_m=spec.radial_distance_m)
             for s in params.segments))
         self.stream = SampleStream("wire", spec.rate_hz, _streams_scenario(duration_s, timing), rng)
+        self.faults = FaultWindow(faults, "wire", self.stream.period_s, params.n_segments)
         self.noise = rng.normal(0.0, spec.noise_m, (self.stream.count, params.n_segments, 3))
         rest = chamber_lengths_m(np.zeros(params.n_coordinates), self.geometry)
         self.lagged = rest.copy()
@@ -312,9 +320,11 @@ class ChainWireModel:
         # dead band: the output only moves when the lagged length pushes past the play
         half_play = 0.5 * spec.backlash_m
         self.output = np.clip(self.output, self.lagged - half_play, self.lagged + half_play)
-        if self.stream.dropped[k]:
+        value = (self.output + self.noise[k])[None]
+        silent = self.faults.apply(range(k, k + 1), (value,))
+        if self.stream.dropped[k] or (silent is not None and silent[0]):
             return None
-        return ChainWireReading(self.stream.stamp_s(k), self.output + self.noise[k])
+        return ChainWireReading(self.stream.stamp_s(k), value[0])
 
     def true_lengths_many_m(self, q_rad: np.ndarray) -> np.ndarray:
         """(K, N, 3) [m]: ``true_lengths_m`` at every row of q_rad (K, 2N), the same
@@ -348,8 +358,10 @@ class ChainWireModel:
                   self.lagged, self.output, outputs)
         self.last_t_s = last
         values = outputs + self.noise[ks]
+        silent = self.faults.apply(range(ks.start, ks.stop), (values,))
         dropped, stamp = self.stream.dropped, self.stream.stamp_s
-        return [None if dropped[k] else ChainWireReading(stamp(k), values[i])
+        return [None if dropped[k] or (silent is not None and silent[i])
+                else ChainWireReading(stamp(k), values[i])
                 for i, k in enumerate(range(ks.start, ks.stop))]
 
 
@@ -394,10 +406,12 @@ class ChainSensorSuite:
     ``wire`` is None when the scenario has no wires (they are optional on an arm)."""
 
     def __init__(self, imu: ImuErrors, wire: WireErrors | None, mocap: ChainMocapErrors,
-                 timing: Timing, duration_s: float, seed: int, params: ChainParameters) -> None:
-        self.imu = ChainImuModel(imu, timing, duration_s, params, chain_stream_rng(seed, "imu"))
+                 timing: Timing, duration_s: float, seed: int, params: ChainParameters,
+                 faults: tuple[ChainFault, ...] = ()) -> None:
+        self.imu = ChainImuModel(imu, timing, duration_s, params, chain_stream_rng(seed, "imu"),
+                                 faults)
         self.wire = (None if wire is None else
                      ChainWireModel(wire, timing, duration_s, params,
-                                    chain_stream_rng(seed, "wire")))
+                                    chain_stream_rng(seed, "wire"), faults))
         self.mocap = ChainMocapModel(mocap, timing, duration_s, params,
                                      chain_stream_rng(seed, "mocap"))

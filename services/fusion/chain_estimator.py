@@ -22,7 +22,15 @@ sensor's samples stamped within it (at their mean stamp, see *time*; the wires' 
 caller may ask at any rate: eval asks at the scenario's 100 Hz). A malformed sample (not
 numbers, wrong shape, a stamp not finite) is dropped and counted in ``counters["dropped"]``,
 never raised; an IMU's or a segment's wires' row alone that is not finite is left out and
-the sample counted in ``counters["partial"]``.
+the sample counted in ``counters["partial"]``. Once calibrated, a device whose readings have
+repeated exactly (all six of an end IMU's components, all three of a segment's wires) for
+``stuck_after_s`` is stuck: its repeats are left out from then on and counted in
+``counters["repeated"]``, until its first changed reading. Real readings carry noise in their
+last bits (a BNO055's noise is one to several of its LSBs: ten repeats of six components in a
+row do not happen), so such a run is a hung I2C read returning the last registers or a snagged
+wire holding its length, and says nothing new; fusing it would pull the arm toward where it
+was. (At rest, before calibration, repeats are taken: a noise-free reading of a still arm is
+the rest.)
 
 State (10 N)
 ------------
@@ -202,6 +210,9 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
         Chi2(3) quantile of the gate.
     max_consecutive_rejections : int
         A channel rejected this many times in a row is fused anyway.
+    stuck_after_s : float
+        Once calibrated, a device whose readings have repeated exactly for this long [s] is
+        stuck: its repeats are left out from then on (0: from the first repeat).
     relinearise_rad, relinearise_min_age_s, relinearise_max_age_s : float
         When the process model is linearised again (see the module's docstring).
     imu_relinearise_hz, imu_relinearise_rad : float
@@ -233,6 +244,7 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
     noise_window_s: float = 3.0
     gate_probability: float = 0.9999
     max_consecutive_rejections: int = 50
+    stuck_after_s: float = 0.1
     relinearise_rad: float = 0.2
     relinearise_min_age_s: float = 3.0
     relinearise_max_age_s: float = 6.0
@@ -250,6 +262,7 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         for name in ("calibration_s", "imu_wait_s", "rest_pressure_pa", "wire_backlash_m",
+                     "stuck_after_s",
                      "gyro_bias_walk_rps_per_sqrt_s",
                      "yaw_walk_rad_per_sqrt_s", "relinearise_min_age_s"):
             value = getattr(self, name)
@@ -567,9 +580,16 @@ class ChainEstimator:
                               ("wire", settings.wire_sigma_m))}
         self.counters: dict = {"dropped": {"pressure": 0, "imu": 0, "wire": 0},
                                "partial": {"imu": 0, "wire": 0}, "late": 0,
+                               "repeated": {"imu": 0, "wire": 0},
                                "calibration_outliers": {"accel": 0, "gyro": 0, "wire": 0},
                                "calibration_without_imus": 0}
         self._all_rows = np.ones(n, dtype=bool)
+        #: each end IMU's (accel, gyro) and each segment's wires as last changed (NaN: none
+        #: yet), and the stamp [s] they have repeated since
+        self._last_imu = np.full((n, 6), np.nan)
+        self._last_wire = np.full((n, 3), np.nan)
+        self._imu_since = np.zeros(n)
+        self._wire_since = np.zeros(n)
 
     # ---- offering samples --------------------------------------------------------------
 
@@ -618,6 +638,10 @@ class ChainEstimator:
                 self.counters["dropped"]["imu"] += 1
                 return
             accel, gyro = np.nan_to_num(accel), np.nan_to_num(gyro)
+        rows = np.concatenate([accel[1:], gyro[1:]], axis=1)
+        ok = self._fresh(t, rows, self._last_imu, self._imu_since, ok, "imu")
+        if ok is None:
+            return
         self._imus.append((t, accel[1:], gyro[1:], ok))
 
     def offer_wire(self, t_s: float, lengths_m: np.ndarray) -> None:
@@ -634,7 +658,28 @@ class ChainEstimator:
                 self.counters["dropped"]["wire"] += 1
                 return
             lengths = np.nan_to_num(lengths)
+        ok = self._fresh(t, lengths, self._last_wire, self._wire_since, ok, "wire")
+        if ok is None:
+            return
         self._wires.append((t, lengths, ok))
+
+    def _fresh(self, t_s: float, rows: np.ndarray, last: np.ndarray, since: np.ndarray,
+               ok: np.ndarray, sensor: str) -> np.ndarray | None:
+        """``ok`` (N,) without the rows (N, k) of stuck devices: once calibrated, rows that
+        repeat ``last`` (N, k) exactly and have since ``since`` (N,) [s], the stamp of their
+        run's first sample, for ``stuck_after_s`` or more (counted in
+        ``counters["repeated"]``). ``last`` and ``since`` updated; None (the sample dropped,
+        counted) when no row is left."""
+        same = ok & (rows == last).all(axis=1)
+        changed = ok & ~same
+        last[changed] = rows[changed]
+        since[changed] = t_s
+        stuck = same & (t_s - since >= self.settings.stuck_after_s - 1e-9)
+        if not (self.calibrated and stuck.any()):
+            return ok
+        self.counters["repeated"][sensor] += int(stuck.sum())
+        ok = ok & ~stuck
+        return ok if ok.any() else None
 
     # ---- the estimate ------------------------------------------------------------------
 

@@ -12,7 +12,9 @@ When a chip's data are read (ACC_DATA on page 0), every chip is given the sample
 IMU model (sim.chain_sensors.ChainImuModel, seeded as ``softfuse eval --robot-file``'s) for
 the newest ``sim/chain_truth`` extrapolated to the read time (``ChainTruthFollower``), sample
 index k on the world's clock (one model sample feeds every chip; the same k, the same errors
-as the evaluation's); a dropped model sample makes the read fail as a NACK does. Each chip is
+as the evaluation's); a dropped model sample makes the read fail as a NACK does, and so does
+a chip's own read while the scenario's faults (sim.chain_faults) hold it out; a stuck chip
+keeps the registers of its fault's first sample. Each chip is
 attached as a ``sim.rigs.powered_bno055.PoweredBno055`` (the planar rig's too): given a
 ``power_dir``, the chips keep their registers there (``bno055-{channel}-0xNN.json``) across the
 chain_imu service's restarts, as real chips keep them while they have power.
@@ -93,7 +95,7 @@ class ChainImuRig:
         self.clock = clock
         chain = scenario.true_robot(source).chain
         self.model = ChainImuModel(scenario.imu, scenario.timing, scenario.duration_s, chain,
-                                   chain_stream_rng(scenario.seed, "imu"))
+                                   chain_stream_rng(scenario.seed, "imu"), scenario.faults)
         self.truth = truth
         self.bus = EmulatedSMBus()
         self.mux = Tca9548aEmulator(bus_name="emulated")
@@ -102,11 +104,14 @@ class ChainImuRig:
         for channel, address in default_placement(chain.n_segments + 1):
             chip = Bno055Emulator(nack_reset_write=True)
             kept_at = power_file(power_dir, f"{channel}-0x{address:02x}")
-            self.mux.channels[channel].attach(address,
-                                              PoweredBno055(chip, self._refresh, kept_at))
+            i = len(self.chips)
+            self.mux.channels[channel].attach(address, PoweredBno055(
+                chip, lambda i=i: self._refresh() and self._chip_ok[i], kept_at))
             self.chips.append(chip)
         self._k = -1
         self._ok = True
+        #: per chip, whether the current sample has it (False while a dropout fault holds it)
+        self._chip_ok = [True] * len(self.chips)
 
     def _refresh(self) -> bool:
         state = self.truth.state_at(self.clock())
@@ -121,5 +126,8 @@ class ChainImuRig:
             self._ok = reading is not None
             if reading is not None:
                 for i, chip in enumerate(self.chips):
-                    chip.set_sample(reading.accel_mps2[i], reading.gyro_rps[i])
+                    # a chip out (sim.chain_faults' dropout: NaN) NACKs its data read
+                    self._chip_ok[i] = bool(np.isfinite(reading.accel_mps2[i]).all())
+                    if self._chip_ok[i]:
+                        chip.set_sample(reading.accel_mps2[i], reading.gyro_rps[i])
         return self._ok

@@ -16,7 +16,9 @@ eval --robot-file``'s, ``chain_stream_rng(seed, "wire")``) for the newest ``sim/
 extrapolated to that instant (``ChainTruthFollower``), sample index k on the world's clock (one
 model sample per k: a second scan within a sample period reads the same one). The lengths are
 those the world publishes itself with ``wire_source = "world"``. A dropped model sample (or no
-truth yet, or past the scenario's end) makes the transfer fail as a bus error does.
+truth yet, or past the scenario's end) makes the transfer fail as a bus error does, and so
+does a scan while the scenario's faults (sim.chain_faults) hold any segment's wires out; stuck
+wires keep the lengths of their fault's first sample.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from __future__ import annotations
 import errno
 import time
 from collections.abc import Callable
+
+import numpy as np
 
 from services.wire.chain_service import wire_inputs
 from sim.chain_scenario import ChainScenario
@@ -68,7 +72,7 @@ class ChainWireRig:
         chain = scenario.true_robot(source).chain
         self.inputs = wire_inputs(chain.n_segments, list(inputs or []), "chain_wire")
         self.model = ChainWireModel(scenario.wire, scenario.timing, scenario.duration_s, chain,
-                                    chain_stream_rng(scenario.seed, "wire"))
+                                    chain_stream_rng(scenario.seed, "wire"), scenario.faults)
         self.truth = truth
         self.stroke_m = stroke_m
         self.vref_v = vref_v
@@ -96,8 +100,10 @@ class ChainWireRig:
         if k != self._k:  # one model sample per k (its lag advanced once)
             self._k = k
             reading = self.model.read(k, state)
-            self._ok = reading is not None
-            if reading is not None:
+            # the ADC cannot leave some of its inputs out: a scan while any segment's wires
+            # are out (sim.chain_faults' dropout) fails as a whole
+            self._ok = reading is not None and bool(np.isfinite(reading.lengths_m).all())
+            if self._ok:
                 for ain, length_m in zip(self.inputs, reading.lengths_m.reshape(-1),
                                          strict=True):
                     self.adc.inputs[ain] = length_m / self.stroke_m * self.vref_v
