@@ -21,8 +21,8 @@ Every ``1 / estimate_rate_hz`` it estimates at this host's time and publishes Ch
 per segment (Dx, Dy), their rates and 2 x 2 covariance, bend and direction with their sigmas,
 the mount yaw; the tip's position (model.chain_dynamics.forward_kinematics); whether the rest
 calibration is done; the newest sample's stamp. Nothing is published before the first sample.
-Health's counters: the estimator's dropped and partial samples per sensor, and this service's
-late and unknown-device messages.
+Health's counters: the estimator's dropped, partial and repeated (a stuck device's) samples per
+sensor, and this service's late and unknown-device messages.
 """
 
 from __future__ import annotations
@@ -182,6 +182,7 @@ class ChainFusionService(Service):
             c = self.estimator.counters
             return {**{f"dropped.{k}": v for k, v in c["dropped"].items()},
                     **{f"partial.{k}": v for k, v in c["partial"].items()},
+                    **{f"repeated.{k}": v for k, v in c["repeated"].items()},
                     "late.imu": self.imus.late, "late.wire": self.wires.late,
                     "late.step": c["late"],
                     "calibration_without_imus": c["calibration_without_imus"],
