@@ -137,13 +137,15 @@ def bench_startup_s() -> float:
 
 
 def run_bench(as_json: bool, *, chain: bool = False, png: str | None = None,
-              chain_max_n: int = 4, chain_duration_s: float = 20.0) -> int:
+              chain_max_n: int = 4, chain_duration_s: float = 20.0,
+              chain_sim_s: float = 10.0, chain_sim_latency=None) -> int:  # noqa: ANN001
     """``softfuse bench``; ``chain``: instead, the arm's cost against N = 1..chain_max_n
     (analysis.chain_bench), its plot to ``png``."""
     if chain:
         from analysis.chain_bench import run_chain_bench
 
-        return run_chain_bench(as_json, png, max_n=chain_max_n, duration_s=chain_duration_s)
+        return run_chain_bench(as_json, png, max_n=chain_max_n, duration_s=chain_duration_s,
+                               sim_s=chain_sim_s, sim_latency=chain_sim_latency)
     steps = bench_steps()
     control_us = bench_controller()
     startup_s = bench_startup_s()

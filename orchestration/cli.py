@@ -123,11 +123,17 @@ def build_parser(describe_services: bool = False) -> argparse.ArgumentParser:
                    help="instead: the arm's cost against N = 1..4 segments (robots/arm3.toml's "
                         "segment repeated): the chain fusion's time per step and per second of "
                         "data, eval's speed (wall and CPU, best of 3, a 20 s open-loop twist), "
-                        "the chain controller's command() time; a table and a plot (--png)")
+                        "the chain controller's command() time, and softfuse sim --robot-file's "
+                        "latencies (acquisition -> estimate, -> DAC written, p99; a closed-loop "
+                        "circle, --chain-sim S seconds per N, 0: none); a table and a plot "
+                        "(--png)")
     p.add_argument("--png", metavar="FILE",
                    help="with --chain: where the plot goes (default chain_cost.png)")
     p.add_argument("--chain-max-n", type=int, default=4, help=argparse.SUPPRESS)
     p.add_argument("--chain-duration", type=float, default=20.0, help=argparse.SUPPRESS)
+    p.add_argument("--chain-sim", type=float, default=10.0, metavar="S",
+                   help="with --chain: simulated seconds of softfuse sim per N for the "
+                        "latencies (default 10; 0: not measured)")
 
     p = sub.add_parser(
         "run", help="run one service in the foreground",
@@ -337,13 +343,15 @@ def _eval_arm(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     if not args.chain and (args.png is not None or args.chain_max_n != 4
-                           or args.chain_duration != 20.0):
+                           or args.chain_duration != 20.0 or args.chain_sim != 10.0):
         print("softfuse bench: --png goes with --chain", file=sys.stderr)
         return 2
     from analysis.bench import run_bench
+    from orchestration.arm_sim_latency import sim_latency
 
     return run_bench(args.json, chain=args.chain, png=args.png, chain_max_n=args.chain_max_n,
-                     chain_duration_s=args.chain_duration)
+                     chain_duration_s=args.chain_duration, chain_sim_s=args.chain_sim,
+                     chain_sim_latency=sim_latency)
 
 
 def _up(args: argparse.Namespace) -> int:

@@ -165,7 +165,7 @@ def test_bench_chain_json_has_a_row_per_n(tmp_path: Path) -> None:
     png = tmp_path / "cost.png"
     done = subprocess.run(
         [sys.executable, "-m", "orchestration.cli", "bench", "--chain", "--json",
-         "--chain-max-n", "2", "--chain-duration", "3", "--png", str(png)],
+         "--chain-max-n", "2", "--chain-duration", "3", "--chain-sim", "0", "--png", str(png)],
         capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
@@ -178,8 +178,8 @@ def test_bench_chain_json_has_a_row_per_n(tmp_path: Path) -> None:
             assert row[key] > 0 and math.isfinite(row[key]), key
         # the fusion alone is part of the evaluation: never slower than the whole of it
         assert row["fusion_x_realtime"] > row["eval_x_realtime"]
-        assert row["sim_latency_p99_ms"] is None
-    assert result["sim_latency_p99"].startswith("not measured")
+        assert row["sim"] is None      # --chain-sim 0: not measured
+    assert result["sim_s"] == 0
     assert result["png"] == str(png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
