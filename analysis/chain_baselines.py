@@ -19,13 +19,15 @@ everything).
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numba
 import numpy as np
 
 from model import chain_generated as gen
 from services.fusion.chain_estimator import smallest_rotation
-from sim.chain_scenario import ChainScenario, OpenLoopRun
+from services.runtime.robot_file import Robot
+from sim.chain_scenario import OpenLoopRun
 
 #: Gauss-Newton iterations per segment and tick (chain_eval._solve_segment's default)
 ITERATIONS = 3
@@ -114,6 +116,24 @@ def _tilt_chain(accel, latest, mounts, g_hat, iterations, rcond, out):  # noqa: 
         out[k] = q
 
 
+class _WireGeometry(Protocol):
+    radial_distance_m: float  # [m] the wires' distance from the segment's axis
+
+
+class ScoredArm(Protocol):
+    """What the arm's scoring and single-sensor baselines read of an arm scenario
+    (analysis.chain_eval.score, wire_baseline; accel_baseline): its name (for errors), its
+    model robot, the settle time [s] before scores count and the wires' radial distance.
+    sim.chain_scenario.ChainScenario is one; analysis.chain_replay.RecordedArm is a
+    recording's."""
+
+    name: str
+    settle_s: float
+    wire: _WireGeometry
+
+    def model_robot(self) -> Robot: ...
+
+
 def latest_reading_index(stamps_s: np.ndarray, ticks_s: np.ndarray) -> tuple[np.ndarray,
                                                                              np.ndarray]:
     """The readings in stamp order and, per tick, the newest one stamped at or before it.
@@ -153,14 +173,14 @@ def held_where_missing(values: np.ndarray, before: np.ndarray) -> np.ndarray:
     return np.where((last >= 0)[:, :, None], held, before[None])
 
 
-def accel_baseline(scenario: ChainScenario, run: OpenLoopRun, ticks: np.ndarray,
+def accel_baseline(scenario: ScoredArm, run: OpenLoopRun, ticks: np.ndarray,
                    calibration_s: float) -> np.ndarray:
     """q (T, 2N) [rad] from the accelerometers' gravity directions alone: a tilt chain (the
     module's docstring), analysis.chain_eval.accel_baseline's results within 1e-12 rad.
 
     Parameters
     ----------
-    scenario : ChainScenario
+    scenario : ScoredArm
         Its model robot's chain (N segments, gravity).
     run : OpenLoopRun
         Its ``imu`` readings (None: dropped) are used.

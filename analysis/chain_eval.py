@@ -40,7 +40,7 @@ from collections.abc import Iterable
 import msgspec
 import numpy as np
 
-from analysis.chain_baselines import accel_baseline, held_where_missing
+from analysis.chain_baselines import ScoredArm, accel_baseline, held_where_missing
 from analysis.chain_pipeline import StampOrderedFeed, WorldPiece, WorldPieces, world_pieces
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
 from services.runtime.robot_file import Robot
@@ -154,7 +154,7 @@ def _latest(events: list, kind: str, ticks: np.ndarray) -> list:
     return out
 
 
-def wire_baseline(scenario: ChainScenario, run: OpenLoopRun, ticks: np.ndarray,
+def wire_baseline(scenario: ScoredArm, run: OpenLoopRun, ticks: np.ndarray,
                   calibration_s: float) -> np.ndarray:
     """q (T, 2N) from each segment's wires alone: (d_w (cos a_i, sin a_i))^+ (l - l_rest)."""
     robot = scenario.model_robot()
@@ -215,7 +215,7 @@ def _wrap(angle_rad: np.ndarray) -> np.ndarray:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def score(scenario: ChainScenario, ticks: np.ndarray, q_est: np.ndarray, q_true: np.ndarray,
+def score(scenario: ScoredArm, ticks: np.ndarray, q_est: np.ndarray, q_true: np.ndarray,
           bend_sigma: np.ndarray | None = None, tip_every: int = TIP_EVERY) -> dict:
     """Per segment bend and direction RMSE [deg] (and 2 sigma coverage), tip RMSE [mm]."""
     robot = scenario.model_robot()

@@ -282,8 +282,9 @@ class _Wires:
 
 @dataclass(frozen=True)
 class RecordedArm:
-    """What analysis.chain_eval.score and the baselines read of a ChainScenario, for a
-    recording: its name, its model robot, the settle time and the wires' radial distance."""
+    """A recording as analysis.chain_baselines.ScoredArm (what analysis.chain_eval.score and
+    the baselines read of a scenario): its name, its model robot, the settle time and the
+    wires' radial distance."""
 
     name: str
     robot: Robot
