@@ -141,6 +141,14 @@ def _stop(proc: subprocess.Popen) -> float:
     return time.monotonic() - started
 
 
+def reap(procs: list[subprocess.Popen]) -> None:
+    """Kill and wait for every process of ``procs`` still running (a test's ``finally``)."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+
+
 class HealthWatch:
     """The newest Health of every service, from a subscriber on ``health/*``."""
 

@@ -15,7 +15,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from conftest import HealthWatch, Received, _spawn, _stop, wait_matching, wait_until
+from conftest import HealthWatch, Received, _spawn, _stop, reap, wait_matching, wait_until
 from model.chain_dynamics import forward_kinematics
 from orchestration.supervisor import wait_for_tcp
 from schemas import (
@@ -126,10 +126,7 @@ def test_the_chain_fusion_service_estimates_an_arm_from_its_keys(endpoint):
         assert fusion.poll() is None, fusion.stdout.read()
         assert _stop(fusion) < 5.0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(timeout=10)
+        reap(procs)
 
     got: list[ChainEstimate] = estimates.all()
     t_est = np.array([(e.t_ns - t0_ns) * 1e-9 for e in got])

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import HealthWatch, Received, _spawn, _spawn_emulated, _stop, wait_until
+from conftest import HealthWatch, Received, _spawn, _spawn_emulated, _stop, reap, wait_until
 from drivers.ads1263 import AINCOM, FULL_SCALE, Ads1263
 from drivers.errors import DeviceError
 from orchestration.supervisor import wait_for_tcp
@@ -234,10 +234,7 @@ def test_the_service_publishes_every_segments_wires_following_the_truth(endpoint
         assert service.poll() is None, service.stdout.read()
         assert _stop(service) < 5.0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(timeout=10)
+        reap(procs)
 
     got: list[SegmentWires] = [m for m in wires.all() if m.t_ns >= t0_ns]
     by_stamp: dict[int, dict[int, SegmentWires]] = {}
