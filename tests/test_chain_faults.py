@@ -197,9 +197,10 @@ def stuck_runs():
 def test_the_fusion_leaves_out_every_stuck_imus_repeats_and_holds_its_bends(stuck_runs):
     """Every IMU repeats its last reading for 4 s at the arm's largest bend and twist: the
     chain fusion leaves the repeats out (each end IMU's 400 samples but those of the first
-    ``stuck_after_s`` = 0.1 s counted as repeated), runs on the model and the wires, and keeps every segment's bend within 0.3 deg
-    RMS (fusing the repeats, segment 2 reads 1.2 deg: the frozen gravity directions pull it)
-    and within 0.15 deg of the run without the fault (0.19 against 0.07 deg at segment 1)."""
+    ``stuck_after_s`` = 0.1 s counted as repeated), runs on the model and the wires, and
+    keeps every segment's bend within 0.3 deg RMS (fusing the repeats, segment 2 reads
+    1.2 deg: the frozen gravity directions pull it) and within 0.15 deg of the run without
+    the fault (0.18 against 0.07 deg at segment 1)."""
     faulty, clean = stuck_runs
     repeated = faulty["counters"]["repeated"]["imu"]
     assert 3 * 385 <= repeated <= 3 * 390, repeated   # 400 samples each, but the first 0.1 s
