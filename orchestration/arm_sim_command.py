@@ -9,16 +9,21 @@ whose inputs follow the truth: sim.rigs.chain_wire; none for a scenario without 
 arm's fusion
 (``chain_fusion``: the robot file's chain EKF, on ``chain/estimate``) and, for a closed-loop
 scenario, its controller (``chain_lqg``: the tip toward ``chain/reference``, which the world
-plays), each its own process under the supervisor, as ``softfuse sim`` runs the planar robot.
+plays) and a valve service per segment (``valves.1`` .. ``valves.N``, instances of ``valves``
+with ``segment = j``: chain_lqg's ``segment/{j}/valves/command`` through the safety logic to an
+emulated MCP4728 whose outputs are segment j's regulator set points on
+``segment/{j}/sim/regulators``, which the world follows, ``setpoints = "valves"``; its ADS1263
+reads monitors that follow segment j's chambers: sim.rigs.valves), each its own process under
+the supervisor, as ``softfuse sim`` runs the planar robot.
 This process watches the keys and, at the end, scores the estimates against the truth as
 ``softfuse eval --robot-file`` scores its own (``analysis.chain_eval.score``: per segment the
 bend and direction RMSE and the bend's 2 sigma coverage after the scenario's settle time, the
 tip's RMSE) and, closed loop, the true tip against the reference (``tip_tracking_rmse_mm``).
 It also counts the ``segment/{j}/wire`` messages per segment (``wire_messages``) and those
-among them with a raw code 0 (``wire_messages_without_codes``: no ADC behind them).
-
-Not yet here: the valve services per segment (closed loop, the commands reach the simulated arm
-without a valve service's safety logic; tests/test_multihost.py runs them on their own hosts).
+among them with a raw code 0 (``wire_messages_without_codes``: no ADC behind them), the names
+of the processes whose Health it heard (``health``) and, as ``softfuse sim`` does, the loop's
+latencies (``latency_ms``: ``estimate`` from chain/estimate's stamps, ``command`` from every
+segment's ``segment/{j}/valves/applied``, pooled: orchestration.sim_command.Latencies).
 """
 
 from __future__ import annotations
@@ -33,8 +38,11 @@ import numpy as np
 import zenoh
 
 from analysis.chain_eval import score
+from drivers.mcp4728 import MCP4728_ADDRESS
+from model.parameters import PSI_TO_PA
 from orchestration.hosts import host_spec, load_deployment
 from orchestration.sim_command import (
+    Latencies,
     decoded_or_counted,
     simulated_host_supervisor,
     start_simulated_host,
@@ -43,6 +51,7 @@ from schemas import (
     ChainEstimate,
     ChainReference,
     Health,
+    PressureCommand,
     SegmentWires,
     SimChainTruth,
     keys,
@@ -74,6 +83,7 @@ class ArmObserver:
         self.health: dict[str, Health] = {}  # the newest of each service
         self.wire_messages: dict[int, int] = {}  # segment j -> segment/{j}/wire messages
         self.wire_messages_without_codes = 0  # of those, with a raw code 0 (no ADC)
+        self.latencies = Latencies()  # estimates' and, pooled, every segment's valves'
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         m = decoded_or_counted(self, sample)
@@ -96,7 +106,10 @@ class ArmObserver:
             elif isinstance(m, SegmentWires):
                 self.wire_messages[m.segment] = self.wire_messages.get(m.segment, 0) + 1
                 self.wire_messages_without_codes += 0 in m.raw_codes
+            elif isinstance(m, PressureCommand):  # segment/{j}/valves/applied
+                self.latencies.on_applied(str(sample.key_expr), m)
             elif isinstance(m, ChainEstimate):
+                self.latencies.on_estimate(m.t_ns, m.t_newest_sample_ns, m.t_published_ns)
                 self.est_t.append(t)
                 self.est_q.append([c for s in m.segments for c in (s.bend_x_rad, s.bend_y_rad)])
                 self.est_sigma.append([s.bend_sigma_rad for s in m.segments])
@@ -150,6 +163,16 @@ def _arm_scenario(robot_file: str, scenario_name: str | None, scenarios_file: st
     return robot, scenario
 
 
+def segment_valves(n: int, p_max_psi: float) -> dict[str, dict]:
+    """The parameters of the valve services of an arm of ``n`` segments on one host, by
+    process name: ``valves.{j}`` drives segment j (its own emulated MCP4728, at 0x60 + j - 1
+    as three chips on one Pi's bus would be), clamping at the scenario's ``p_max_psi`` as its
+    controller allocates."""
+    return {f"valves{keys.INSTANCE_SEPARATOR}{j}": {
+        "segment": j, "dac_address": MCP4728_ADDRESS + j - 1,
+        "safety": {"p_max_pa": p_max_psi * PSI_TO_PA}} for j in range(1, n + 1)}
+
+
 def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: str | None,
                 scenario_name: str | None, scenarios_file: str | None) -> int:
     robot, scenario = _arm_scenario(robot_file, scenario_name, scenarios_file)
@@ -169,6 +192,8 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
     if closed_loop:
         params["chain_lqg"] = {"robot_file": str(robot_file), "controller": {
             "control_rate_hz": scenario.control_rate_hz, "p_max_psi": scenario.p_max_psi}}
+        params.update(segment_valves(robot.chain.n_segments, scenario.p_max_psi))
+        params["chain_world"]["setpoints"] = "valves"  # what the valves' DACs set
     # every process's emulated devices are the arm's (chain_imu's and chain_wire's chips
     # follow its truth)
     emulation = {"arm_scenario": scenario.name,
@@ -187,7 +212,7 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
             subs = [session.declare_subscriber(keys.full_key(deployment.robot, key),
                                                observer.on_sample)
                     for key in (keys.CHAIN_ESTIMATE, keys.SIM_CHAIN_TRUTH, keys.CHAIN_REFERENCE,
-                                "health/*", "segment/*/wire")]
+                                "health/*", "segment/*/wire", "segment/*/valves/applied")]
             next_print = time.monotonic() + 2.0
             try:
                 while not supervisor.stop.wait(0.05):
@@ -219,6 +244,9 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
                            if h.counters},
               "wire_messages": {str(j): n for j, n in sorted(observer.wire_messages.items())},
               "wire_messages_without_codes": observer.wire_messages_without_codes,
+              "health": sorted(observer.health),
+              # the chain fusion has no alignment lag: no estimate_beyond_lag
+              "latency_ms": observer.latencies.percentiles(None),
               **(result or {"segments": None, "tip_rmse_mm": None})}
     if closed_loop:
         report["tip_tracking_rmse_mm"] = observer.tracking_rmse_mm(scenario.settle_s,
@@ -243,3 +271,10 @@ def _print_report(r: dict) -> None:
     print(f"  tip RMSE {r['tip_rmse_mm']:.2f} mm")
     if r.get("tip_tracking_rmse_mm") is not None:
         print(f"  tip tracking RMSE {r['tip_tracking_rmse_mm']:.2f} mm (true tip - reference)")
+    latency = r["latency_ms"]
+    if "estimate_p50" in latency:
+        print(f"  acquisition -> estimate published: p50 {latency['estimate_p50']} ms, "
+              f"p99 {latency['estimate_p99']} ms")
+    if "command_p50" in latency:
+        print(f"  acquisition -> DAC written (every segment's valves): p50 "
+              f"{latency['command_p50']} ms, p99 {latency['command_p99']} ms")

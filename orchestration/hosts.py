@@ -1,4 +1,11 @@
-"""hosts.toml: the deployment, validated; the command line that starts each service."""
+"""hosts.toml: the deployment, validated; the command line that starts each service.
+
+A host's ``services`` names catalog services (``"valves"``) or instances of one
+(``"valves.1"``: service ``valves``, instance ``1``; ``schemas.keys.split_instance``), each
+its own process with its own ``params."valves.1"`` table, its own name in the supervisor and
+its own Health (``health/valves.1``); instances of one service share its Zenoh identity
+(``{service}`` in the zenoh table is the catalog name, as ``softfuse acl`` writes them).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +18,7 @@ import msgspec
 
 from orchestration.catalog import SERVICES, UnknownService
 from orchestration.supervisor import RestartPolicy
+from schemas import keys
 from schemas.config_files import ConfigError, assignments, convert_config, read_toml
 from services.runtime.config import ZenohSettings
 
@@ -18,13 +26,14 @@ from services.runtime.config import ZenohSettings
 class HostSpec(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     """One host of hosts.toml."""
 
+    #: catalog services, or instances of one (``"valves.1"``): one process each
     services: list[str] = []
     router: list[str] = []  # listen endpoints of a router this host runs (empty: none)
     #: that router's other settings: credentials_file, access_control_file, tls_* (its own
     #: certificate), lease_ms, ... (``mode`` and ``listen`` are the router's own)
     router_zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)
     zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)
-    params: dict[str, dict[str, Any]] = {}  # service name -> parameter overrides
+    params: dict[str, dict[str, Any]] = {}  # service (or instance) name -> its parameters
     restart: RestartPolicy = msgspec.field(default_factory=RestartPolicy)  # crash restarts
     #: a simulated host: its services run on the simulated robot's devices
     #: (``python -m sim.emulated_host``), with these ``sim.emulation.EmulationSettings``
@@ -68,22 +77,35 @@ def host_spec(deployment: Deployment, host: str, source: str) -> HostSpec:
         known = ", ".join(sorted(deployment.hosts))
         raise ConfigError(source, f"hosts.{host}", f"no such host (hosts: {known})")
     spec = deployment.hosts[host]
+    field = f"hosts.{host}.services"
     for name in spec.services:
-        if name not in SERVICES:
-            raise ConfigError(source, f"hosts.{host}.services", str(UnknownService(name)))
+        try:
+            service, _instance = keys.split_instance(name)
+        except ValueError as exc:
+            raise ConfigError(source, field, str(exc)) from None
+        if service not in SERVICES:
+            raise ConfigError(source, field, str(UnknownService(service)))
+    repeated = sorted({name for name in spec.services if spec.services.count(name) > 1})
+    if repeated:
+        raise ConfigError(source, field, f"{', '.join(map(repr, repeated))} listed twice: "
+                          "expected each process once (instances of one service: "
+                          "'valves.1', 'valves.2')")
     return spec
 
 
 def service_command(deployment: Deployment, host: str, spec: HostSpec, name: str) -> list[str]:
-    """The argv that starts service ``name`` of ``host``: ``python -m orchestration.cli run``,
-    or on an emulated host ``python -m sim.emulated_host`` with its emulation settings."""
-    z = for_service(spec.zenoh, name)
+    """The argv that starts service (or instance) ``name`` of ``host``: ``python -m
+    orchestration.cli run SERVICE``, or on an emulated host ``python -m sim.emulated_host
+    SERVICE`` with its emulation settings; ``--set`` from ``params.<name>``. (An instance's
+    name reaches its process from the supervisor: orchestration.supervisor.)"""
+    service, _instance = keys.split_instance(name)
+    z = for_service(spec.zenoh, service)
     if spec.emulated:
-        argv = [sys.executable, "-m", "sim.emulated_host", name]
+        argv = [sys.executable, "-m", "sim.emulated_host", service]
         for text in assignments(spec.emulation):
             argv += ["--emulate", text]
     else:
-        argv = [sys.executable, "-m", "orchestration.cli", "run", name]
+        argv = [sys.executable, "-m", "orchestration.cli", "run", service]
     argv += ["--robot", deployment.robot, "--host", host, "--mode", z.mode]
     for ep in z.listen:
         argv += ["--listen", ep]

@@ -78,6 +78,49 @@ def decoded_or_counted(observer, sample: zenoh.Sample) -> Message | None:  # noq
         return None
 
 
+class Latencies:
+    """The loop's latencies as ``softfuse sim`` reports them [ms] (``percentiles``):
+    ``estimate`` (acquisition of the newest sample behind an estimate -> it was published),
+    ``estimate_beyond_lag`` (published - the estimate's own time, less the fusion's lag) and
+    ``command`` (acquisition of the newest sample behind a command -> a valve service's first
+    DAC write of it: everything included). The caller holds its own lock."""
+
+    def __init__(self) -> None:
+        self.estimate_ms: list[float] = []
+        self.beyond_lag_ms: list[float] = []
+        self.command_ms: list[float] = []
+        self._last_source_ns: dict[str, int] = {}  # per valves/applied key: its newest source
+
+    def on_estimate(self, t_ns: int, t_newest_sample_ns: int, t_published_ns: int) -> None:
+        """A StateEstimate's or ChainEstimate's stamps (unstamped ones are left out)."""
+        if t_newest_sample_ns and t_published_ns:
+            self.estimate_ms.append((t_published_ns - t_newest_sample_ns) * 1e-6)
+            self.beyond_lag_ms.append((t_published_ns - t_ns) * 1e-6)
+
+    def on_applied(self, key: str, m: PressureCommand) -> None:
+        """A valve service's DAC write on ``key`` (``valves/applied`` or a segment's): its
+        first write of a new command (t_ns = when written) counts."""
+        if m.t_source_ns == self._last_source_ns.get(key, 0):
+            return
+        self._last_source_ns[key] = m.t_source_ns
+        if m.t_source_ns:
+            self.command_ms.append((m.t_ns - m.t_source_ns) * 1e-6)
+
+    def percentiles(self, lag_ms: float | None) -> dict[str, float]:
+        """p50 and p99 of each latency heard [ms] (``estimate_beyond_lag`` only with the
+        fusion's ``lag_ms``)."""
+        series = [("estimate", self.estimate_ms, 0.0), ("command", self.command_ms, 0.0)]
+        if lag_ms is not None:
+            series.insert(1, ("estimate_beyond_lag", self.beyond_lag_ms, lag_ms))
+        latency: dict[str, float] = {}
+        for name, values, minus in series:
+            arr = np.array(values) - minus
+            if arr.size:
+                latency[f"{name}_p50"] = round(float(np.percentile(arr, 50)), 3)
+                latency[f"{name}_p99"] = round(float(np.percentile(arr, 99)), 3)
+        return latency
+
+
 class Observer:
     """Collects sim/truth and every Health over a client session."""
 
@@ -94,12 +137,9 @@ class Observer:
         self.est_t: list[float] = []
         self.est_q: list[float] = []
         self.estimator = ""
-        self.latency_ms: list[float] = []
-        self.beyond_lag_ms: list[float] = []
+        self.latencies = Latencies()
         self.ref_t: list[float] = []
         self.ref_q: list[float] = []
-        self.command_latency_ms: list[float] = []
-        self.last_source_ns = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         message = decoded_or_counted(self, sample)
@@ -119,23 +159,16 @@ class Observer:
                 self.est_t.append(message.t_ns * 1e-9)
                 self.est_q.append(message.theta_rad)
                 self.estimator = message.estimator.value
-                if message.t_newest_sample_ns and message.t_published_ns:
-                    # stamped by the fusion service itself: acquisition of the newest sample ->
-                    # published, and published - (estimate time + lag) = its delay beyond the lag
-                    self.latency_ms.append(
-                        (message.t_published_ns - message.t_newest_sample_ns) * 1e-6)
-                    self.beyond_lag_ms.append((message.t_published_ns - message.t_ns) * 1e-6)
+                # stamped by the fusion service itself: acquisition of the newest sample ->
+                # published, and published - (estimate time + lag) = its delay beyond the lag
+                self.latencies.on_estimate(message.t_ns, message.t_newest_sample_ns,
+                                           message.t_published_ns)
             elif isinstance(message, Reference) and message.mode == ReferenceMode.ANGLE:
                 self.ref_t.append(message.t_ns * 1e-9)
                 self.ref_q.append(message.theta_ref_rad)
-            elif (isinstance(message, PressureCommand) and str(sample.key_expr).endswith(
-                    keys.VALVES_APPLIED) and message.t_source_ns != self.last_source_ns):
-                # the valve service's first DAC write of a new command (t_ns = when written):
-                # acquisition of the newest sample behind the command -> DAC written
-                self.last_source_ns = message.t_source_ns
-                if message.t_source_ns:
-                    self.command_latency_ms.append(
-                        (message.t_ns - message.t_source_ns) * 1e-6)
+            elif isinstance(message, PressureCommand) and str(sample.key_expr).endswith(
+                    keys.VALVES_APPLIED):
+                self.latencies.on_applied(str(sample.key_expr), message)
 
     def line(self, elapsed_s: float) -> str:
         with self.lock:
@@ -286,18 +319,6 @@ def _watch(supervisor: Supervisor, observer: Observer, cpu: CpuWindow, duration_
         cpu.sample(supervisor, observer.plant_time_s(), now)
 
 
-def _latencies(observer: Observer, lag_ms: float) -> dict[str, float]:
-    latency: dict[str, float] = {}
-    for name, values, minus in (("estimate", observer.latency_ms, 0.0),
-                                ("estimate_beyond_lag", observer.beyond_lag_ms, lag_ms),
-                                ("command", observer.command_latency_ms, 0.0)):
-        arr = np.array(values) - minus
-        if arr.size:
-            latency[f"{name}_p50"] = round(float(np.percentile(arr, 50)), 3)
-            latency[f"{name}_p99"] = round(float(np.percentile(arr, 99)), 3)
-    return latency
-
-
 def _joint_table(joint: JointParameters) -> dict:
     """``joint`` as a TOML table (fields left at None are left out: TOML has no null)."""
     return {k: v for k, v in msgspec.to_builtins(joint).items() if v is not None}
@@ -400,7 +421,7 @@ def _run_sim(duration_s: float, as_json: bool, hosts_file: str | None,
         "rmse_mocap": observer.rmse_deg(skip_s=scenario.settle_s, until_s=duration_s,
                                         against="mocap"),
         "estimates": len(observer.est_t),
-        "latency_ms": _latencies(observer, lag_ms),
+        "latency_ms": observer.latencies.percentiles(lag_ms),
         "lag_ms": lag_ms,
         "cpu_percent": cpu.percent(),
         "messages": observer.messages(),

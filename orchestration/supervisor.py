@@ -1,6 +1,8 @@
 """Supervise a host's service processes: start, restart with backoff on a crash, stop all.
 
-A child that exits with code 2 (a configuration error) is not restarted: it would only fail
+Each child is told its name in the host's list (``SOFTFUSE_PROCESS``: an instance's, such as
+``valves.1``, becomes its node's name, so its Health is ``health/valves.1``). A child that
+exits with code 2 (a configuration error) is not restarted: it would only fail
 again. Any other exit is a crash and restarts after a backoff that doubles from 0.2 s to 10 s
 and resets once the child has run for 10 s (``RestartPolicy``; a host's ``[hosts.X.restart]``
 table in hosts.toml changes it).
@@ -18,6 +20,8 @@ import time
 from dataclasses import dataclass, field
 
 import msgspec
+
+from services.runtime.node import PROCESS_NAME_ENV
 
 log = logging.getLogger("softfuse.supervisor")
 
@@ -112,7 +116,8 @@ class Supervisor:
     def _start(self, child: Child) -> None:
         # a restarted service knows it (services.runtime.calibration_store): it must not
         # re-measure its rest offsets on a robot that is no longer at rest
-        env = dict(os.environ, SOFTFUSE_RESTARTS=str(child.restarts))
+        env = dict(os.environ, SOFTFUSE_RESTARTS=str(child.restarts),
+                   **{PROCESS_NAME_ENV: child.name})
         child.process = subprocess.Popen(child.argv, env=env)
         child.started_at = time.monotonic()
         child.restart_at = None

@@ -61,6 +61,8 @@ REGISTRY: dict[str, type[Message]] = {
     "segment/*/valves/measured": PressureMeasured,
     "segment/*/valves/status": ValveStatus,
     "segment/*/valves/estop": EStop,
+    #: what segment j's emulated DAC tells its simulated regulators (softfuse sim --robot-file)
+    "segment/*/sim/regulators": PressureCommand,
     "chain/estimate": ChainEstimate,
     "chain/reference": ChainReference,  # the arm's tip reference, for chain_lqg
     "sim/chain_truth": SimChainTruth,  # the simulated arm's truth (softfuse sim --robot-file)
@@ -100,7 +102,33 @@ def mocap_pose(body: str) -> str:
 
 
 def health(service: str) -> str:
+    """``health/{service}``: a service's Health (an instance's own name: ``health/valves.1``)."""
     return f"health/{_segment(service, 'service name')}"
+
+
+#: between a service's name and its instance's in a process name (``valves.1``)
+INSTANCE_SEPARATOR = "."
+_INSTANCE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def split_instance(name: str) -> tuple[str, str]:
+    """A process name as (service, instance): ``"valves.1"`` -> ``("valves", "1")``, a plain
+    ``"valves"`` -> ``("valves", "")``. The name is one key segment (its Health is on
+    ``health/{name}``); the instance is letters, digits, '_' and '-' (no further '.').
+
+    Raises
+    ------
+    ValueError
+        If the service or the instance part is empty or has other characters.
+    """
+    service, dot, instance = name.partition(INSTANCE_SEPARATOR)
+    if not _SEGMENT.match(service):
+        raise ValueError(f"service name {service!r} of {name!r} is not a valid key segment "
+                         "(letters, digits, '_', '-')")
+    if dot and not _INSTANCE.match(instance):
+        raise ValueError(f"instance {instance!r} of {name!r} must be letters, digits, '_' or "
+                         f"'-' (as in 'valves{INSTANCE_SEPARATOR}1')")
+    return service, instance
 
 
 def _segment_number(j: int) -> int:
@@ -150,6 +178,18 @@ def segment_valves(j: int, what: str) -> str:
             f"unknown valves key {what!r}: expected one of {', '.join(SEGMENT_VALVE_KEYS)}"
         )
     return f"{SEGMENT_ROOT}/{number}/valves/{what}"
+
+
+def segment_sim_regulators(j: int) -> str:
+    """``segment/{j}/sim/regulators``: segment ``j``'s twin of ``sim/regulators`` (what its
+    valve service's emulated DAC tells the simulated arm's regulators).
+
+    Raises
+    ------
+    ValueError
+        If ``j`` is not an integer 1..MAX_SEGMENTS.
+    """
+    return f"{SEGMENT_ROOT}/{_segment_number(j)}/sim/regulators"
 
 
 def alive(service: str) -> str:

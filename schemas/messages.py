@@ -380,7 +380,8 @@ class ChainReference(Message, kw_only=True):
 
 class SegmentTruth(msgspec.Struct, kw_only=True):
     """One segment of a ``SimChainTruth``: its true bending components and their first two
-    derivatives (what an emulated IMU at its end reads: sim.rigs.chain_imu)."""
+    derivatives (what an emulated IMU at its end reads: sim.rigs.chain_imu), and its chambers'
+    true pressures (what the regulators' monitor outputs follow: sim.rigs.valves)."""
 
     bend_x_rad: float  # [rad] true bending component Dx
     bend_y_rad: float  # [rad] true bending component Dy
@@ -388,6 +389,9 @@ class SegmentTruth(msgspec.Struct, kw_only=True):
     rate_y_rps: float  # [rad/s] rate of Dy
     accel_x_rps2: float  # [rad/s^2] second derivative of Dx
     accel_y_rps2: float  # [rad/s^2] second derivative of Dy
+    #: [Pa] true chamber pressures p1, p2, p3 (after the pneumatic lag); added with a default
+    #: (a truth from before it decodes with zeros)
+    pressure_pa: Vec3 = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         _require_finite(self)

@@ -5,8 +5,12 @@ IMUs and wires with their seeded errors) on the wall clock and publishes each ev
 wall clock reaches it, on the arm's keys of the message contract. Open loop
 (``input = "pressure"``), ``sim.chain_scenario.OpenLoopWorld`` runs a few tenths of a second
 ahead, in a thread; closed loop (``input = "tip"``), the plant is advanced to every event as
-it comes under the set points last received on ``segment/{j}/valves/command`` (held; 0 before
-the first), as ``analysis.chain_closed_loop`` does on simulated time. Published:
+it comes under the set points last received (held; 0 before the first), as
+``analysis.chain_closed_loop`` does on simulated time: the controller's
+``segment/{j}/valves/command`` (``setpoints = "commands"``), or, with a valve service per
+segment (``setpoints = "valves"``, as the planar plant's), what segment j's emulated DAC tells
+its regulators on ``segment/{j}/sim/regulators`` (sim.rigs.valves): then everything the valves'
+safety logic does (clamp, slew limit, watchdog, e-stop) reaches the chambers. Published:
 
 * every IMU reading round as ``imu/{device}/raw`` (devices ``base``, ``end1`` ... ``endN``,
   one ``t_ns``: the round's stamp, which carries the scenario's jitter and host offset), unless
@@ -17,17 +21,18 @@ the first), as ``analysis.chain_closed_loop`` does on simulated time. Published:
   driver from an emulated chip whose inputs follow ``sim/chain_truth`` (sim.rigs.chain_wire),
   as softfuse sim runs it;
 * the set points the arm follows, at the scenario's control rate, as
-  ``segment/{j}/valves/applied`` (open loop the scenario's; closed loop those it holds);
+  ``segment/{j}/valves/applied`` (open loop the scenario's; closed loop those it holds),
+  unless the valve services publish what they wrote there (``setpoints = "valves"``, or
+  ``publish_applied = false``);
 * closed loop, the tip reference (sim.chain_scenario.tip_reference) as ``chain/reference``, at
   the control rate;
-* the true state as ``sim/chain_truth`` (bending components, their first two derivatives and
-  the tip): open loop at 100 Hz, closed loop at the control rate.
+* the true state as ``sim/chain_truth`` (bending components, their first two derivatives, the
+  chambers' pressures and the tip): open loop at 100 Hz, closed loop at the control rate.
 
-Closed loop, the commands reach the arm as ``segment/{j}/valves/command`` messages; a valve
-service per segment can sit in between (``publish_applied = false``: it publishes what it wrote).
 The experiment's t = 0 is ``start_epoch_s`` on the wall clock (0: ``start_margin_s`` after every
-reader has subscribed and every chip service, chain_imu and chain_wire when they are the
-sources, reads its chips).
+reader has subscribed, every chip service, chain_imu and chain_wire when they are the
+sources, reads its chips and, with ``setpoints = "valves"``, every segment's valve service has
+said its state on ``segment/{j}/valves/status``).
 """
 
 from __future__ import annotations
@@ -49,8 +54,10 @@ from schemas import (
     SegmentTruth,
     SegmentWires,
     SimChainTruth,
+    ValveStatus,
     keys,
 )
+from schemas.config_files import ConfigError
 from services.runtime import Service, run_service
 
 #: true time [s] of the world per piece computed ahead
@@ -79,6 +86,10 @@ class ChainWorldService(Service):
         #: publish the set points the arm follows on segment/{j}/valves/applied (false when
         #: each segment has a valve service of its own, which publishes what it wrote there)
         publish_applied: bool = True
+        #: closed loop, the set points the arm follows: the controller's commands
+        #: (segment/{j}/valves/command) or what each segment's valve service's emulated DAC
+        #: tells its regulators (segment/{j}/sim/regulators; the world publishes no applied)
+        setpoints: Literal["commands", "valves"] = "commands"
         #: with start_epoch_s 0: t = 0 this long after every reader has subscribed [s] (the
         #: IMUs' chips reset, 650 ms)
         start_margin_s: float = 1.5
@@ -97,6 +108,12 @@ class ChainWorldService(Service):
         self.true_robot = scenario.true_robot(source)  # what the plant simulates
         self.n = self.robot.chain.n_segments
         self.closed_loop = scenario.input == "tip"
+        if params.setpoints == "valves" and not self.closed_loop:
+            raise ConfigError(params.scenarios_file or "scenarios_arm", "setpoints",
+                              f"scenario {scenario.name!r} is open loop (its set points are "
+                              "its own): expected setpoints = \"commands\"")
+        self.from_valves = params.setpoints == "valves"
+        self.publish_applied = params.publish_applied and not self.from_valves
         self.world = (None if self.closed_loop else
                       OpenLoopWorld(scenario, sensors=True, source=source))
         self.lock = threading.Lock()
@@ -104,14 +121,15 @@ class ChainWorldService(Service):
         if self.closed_loop:
             self.reference = node.publisher(keys.CHAIN_REFERENCE, ChainReference)
             for j in range(1, self.n + 1):
-                node.subscribe(keys.segment_valves(j, "command"), self._on_command)
+                node.subscribe(keys.segment_sim_regulators(j) if self.from_valves
+                               else keys.segment_valves(j, "command"), self._on_set_points)
         self.devices = ["base", *(f"end{j}" for j in range(1, self.n + 1))]
         self.imus = [node.publisher(keys.imu_raw(d), ImuRaw) for d in self.devices]
         self.wires = ([] if params.wire_source == "service" else
                       [node.publisher(keys.segment_wire(j), SegmentWires)
                        for j in range(1, self.n + 1)])
-        self.valves = [node.publisher(keys.segment_valves(j, "applied"), PressureCommand)
-                       for j in range(1, self.n + 1)]
+        self.valves = ([node.publisher(keys.segment_valves(j, "applied"), PressureCommand)
+                        for j in range(1, self.n + 1)] if self.publish_applied else [])
         self.truth = node.publisher(keys.SIM_CHAIN_TRUTH, SimChainTruth)
         self.events: queue.Queue = queue.Queue(maxsize=8)
         #: the services that read their chips for this world (chain_imu, chain_wire): set once
@@ -121,8 +139,18 @@ class ChainWorldService(Service):
                                ("chain_wire", params.wire_source)) if source == "service"}
         for name in self.chips_reading:
             node.subscribe(keys.health(name), self._on_health)
+        #: with setpoints = "valves": set once segment j's valve service has said its state
+        self.valves_up = {j: threading.Event() for j in range(1, self.n + 1)
+                          if self.from_valves}
+        for j in self.valves_up:
+            node.subscribe(keys.segment_valves(j, "status"), self._on_valve_status)
 
-    def _on_command(self, key: str, m: PressureCommand) -> None:
+    def _on_valve_status(self, key: str, _m: ValveStatus) -> None:
+        j = keys.segment_of(keys.relative_key(key))
+        if j in self.valves_up:
+            self.valves_up[j].set()
+
+    def _on_set_points(self, key: str, m: PressureCommand) -> None:
         j = keys.segment_of(keys.relative_key(key))
         if j is not None and 1 <= j <= self.n:
             with self.lock:
@@ -144,9 +172,9 @@ class ChainWorldService(Service):
                 events += [(r.t_stamp_s, 1, "wire", r) for r in piece.wire or []
                            if r is not None]
             true_chain = self.true_robot.chain
-            events += [(t, 3, "truth", (q, qd, dynamics(q, qd, p, true_chain))) for t, q, qd, p
-                       in zip(piece.t_s, piece.q_rad, piece.qd_rad_per_s, piece.pressure_pa,
-                              strict=True)]
+            events += [(t, 3, "truth", (q, qd, dynamics(q, qd, p, true_chain), p))
+                       for t, q, qd, p in zip(piece.t_s, piece.q_rad, piece.qd_rad_per_s,
+                                              piece.pressure_pa, strict=True)]
             end = piece.t_s[-1] if piece.t_s.size else 0.0
             ticks = []
             while next_tick * control_dt <= end:
@@ -177,13 +205,13 @@ class ChainWorldService(Service):
                                      lengths_m=tuple(map(float, payload.lengths_m[j])),
                                      raw_codes=(0, 0, 0)))
         elif kind == "set_points":
-            if not self.params.publish_applied:
+            if not self.publish_applied:
                 return
             for j, pub in enumerate(self.valves):
                 pub.put(PressureCommand(t_ns=t_ns, pressure_pa=tuple(map(float, payload[j])),
                                         t_source_ns=0))
         else:
-            q, qd, qdd = payload
+            q, qd, qdd, p = payload
             tip = forward_kinematics(q, self.robot.chain)[-1][1]
             self.truth.put(SimChainTruth(
                 t_ns=t_ns,
@@ -191,7 +219,9 @@ class ChainWorldService(Service):
                                        rate_x_rps=float(qd[2 * j]),
                                        rate_y_rps=float(qd[2 * j + 1]),
                                        accel_x_rps2=float(qdd[2 * j]),
-                                       accel_y_rps2=float(qdd[2 * j + 1]))
+                                       accel_y_rps2=float(qdd[2 * j + 1]),
+                                       pressure_pa=(float(p[j][0]), float(p[j][1]),
+                                                    float(p[j][2])))
                           for j in range(self.n)],
                 tip_position_m=(float(tip[0]), float(tip[1]), float(tip[2]))))
 
@@ -215,12 +245,12 @@ class ChainWorldService(Service):
         """The experiment's t = 0 on the wall clock (the class's docstring)."""
         if self.params.start_epoch_s:
             return self.params.start_epoch_s
-        readers = [*self.wires, *(self.valves if self.params.publish_applied else []),
-                   *([self.truth] if self.chips_reading else []),
+        readers = [*self.wires, *self.valves,
+                   *([self.truth] if self.chips_reading or self.valves_up else []),
                    *([self.reference] if self.closed_loop else [])]
+        ready = [*self.chips_reading.values(), *self.valves_up.values()]
         deadline = time.monotonic() + self.params.readers_timeout_s
-        while not (all(p.matched for p in readers)
-                   and all(e.is_set() for e in self.chips_reading.values())):
+        while not (all(p.matched for p in readers) and all(e.is_set() for e in ready)):
             if self.node.stop.wait(0.05) or time.monotonic() >= deadline:
                 break
         return time.time() + self.params.start_margin_s
@@ -271,7 +301,7 @@ class ChainWorldService(Service):
                     tip_velocity_mps=tuple(map(float, velocity))))
                 self._publish(t_ns, "set_points", held)
                 self._publish(t_ns, "truth", (state.q_rad, state.qd_rad_per_s,
-                                              state.qdd_rad_per_s2))
+                                              state.qdd_rad_per_s2, state.pressure_pa))
                 continue
             reading = model.read(k, state)
             if reading is not None:

@@ -8,7 +8,10 @@ mocap service a NatNet server on loopback. Every rig reads ``sim/truth`` through
 sensor error models, as ``softfuse eval`` does. With ``arm_scenario`` the devices are an arm's:
 chain_imu gets its N + 1 BNO055s behind a TCA9548A (sim.rigs.chain_imu), chain_wire an ADS1263
 whose inputs carry its 3 N wires (sim.rigs.chain_wire), both following ``sim/chain_truth``
-through the arm scenario's error models, as ``softfuse eval --robot-file`` does. The host's
+through the arm scenario's error models, as ``softfuse eval --robot-file`` does, and the valve
+service of segment j (``segment = j``) its own MCP4728 (at its ``dac_address``), whose outputs
+set segment j's simulated regulators on ``segment/{j}/sim/regulators``, and ADS1263, reading
+monitors that follow segment j's chambers in ``sim/chain_truth``. The host's
 clock error of the scenario (``timing.clock_offset_s``) becomes the process's clock offset.
 
 ``python -m sim.emulated_host`` installs these devices and then runs the service (what
@@ -23,7 +26,9 @@ from typing import Any
 import msgspec
 
 from drivers.errors import DeviceError
+from drivers.mcp4728 import MCP4728_ADDRESS
 from schemas import PressureCommand, keys
+from schemas.config_files import ConfigError
 from services.runtime.devices import EMULATED, Devices
 from sim.scenario import Scenario, scenario_named
 from sim.sensors import SENSOR_HOST
@@ -104,19 +109,40 @@ class EmulatedDevices(Devices):
         return follower
 
     def _valves(self):  # noqa: ANN202
+        """The valve service's chips (sim.rigs.valves.ValveRig): the planar robot's, or with
+        ``arm_scenario`` those of the arm's segment ``params.segment``."""
         from sim.rigs.valves import ValveRig
 
         if self._valve_rig is None:
             p = self.params
-            regulators = self.node.publisher(keys.SIM_REGULATORS, PressureCommand)
+            if not MCP4728_ADDRESS <= p.dac_address <= MCP4728_ADDRESS + 7:
+                raise ConfigError("params", "dac_address", f"expected 0x60..0x67 (the "
+                                  f"MCP4728's 1100 A2 A1 A0), got {p.dac_address:#x}")
+            if self.settings.arm_scenario:
+                key, chambers = self._segment_valves(p.segment)
+            else:
+                key, chambers = keys.SIM_REGULATORS, self._truth_follower()
+            regulators = self.node.publisher(key, PressureCommand)
 
             def publish(set_points_pa: tuple[float, float, float]) -> None:
                 regulators.put(PressureCommand(t_ns=self.node.now_ns(), pressure_pa=set_points_pa,
                                                t_source_ns=0))
 
-            self._valve_rig = ValveRig(self._truth_follower(), p.regulator, p.monitor_inputs,
-                                       p.dac_channels, publish)
+            self._valve_rig = ValveRig(chambers, p.regulator, p.monitor_inputs, p.dac_channels,
+                                       publish, p.dac_address)
         return self._valve_rig
+
+    def _segment_valves(self, j: int):  # noqa: ANN202
+        """Segment ``j``'s regulators key and chambers (sim.rigs.valves.SegmentChambers), or
+        a ConfigError if the arm has no segment ``j``."""
+        from sim.rigs.valves import SegmentChambers
+
+        s = self.settings
+        n = self.arm.model_robot(s.scenarios_file or None).chain.n_segments
+        if not 1 <= j <= n:
+            raise ConfigError("params", "segment", f"expected 1..{n} (a segment of "
+                              f"{s.arm_scenario}'s arm of {n}), got {j}")
+        return keys.segment_sim_regulators(j), SegmentChambers(self._chain_truth_follower(), j)
 
     def i2c(self, path: str) -> Any:
         if path != EMULATED:

@@ -83,9 +83,10 @@ ARM_EXAMPLES: dict[type[Message], Message] = {
         seq=33,
         segments=[
             SegmentTruth(bend_x_rad=0.3, bend_y_rad=0.4, rate_x_rps=0.0625, rate_y_rps=-0.125,
-                         accel_x_rps2=0.5, accel_y_rps2=-0.25),
+                         accel_x_rps2=0.5, accel_y_rps2=-0.25,
+                         pressure_pa=(120000.0, 0.0, 48000.5)),
             SegmentTruth(bend_x_rad=-0.125, bend_y_rad=0.0, rate_x_rps=0.25, rate_y_rps=0.0,
-                         accel_x_rps2=0.0, accel_y_rps2=1.5),
+                         accel_x_rps2=0.0, accel_y_rps2=1.5, pressure_pa=(0.0, 96500.25, 0.0)),
         ],
         tip_position_m=(0.0375, -0.015625, 0.390625),
     ),

@@ -24,6 +24,22 @@ from services.runtime.stats import MessageStats
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("softfuse")
 
+#: the environment variable in which whoever starts a process (orchestration.supervisor) gives
+#: its name in its host's ``services`` list: an instance's (``valves.1``) becomes its node's
+PROCESS_NAME_ENV = "SOFTFUSE_PROCESS"
+
+
+def process_name(service: str, environ: dict[str, str] | None = None) -> str:
+    """The name a process of ``service`` goes by: ``SOFTFUSE_PROCESS`` when it names an
+    instance of ``service`` (``valves.1`` for ``valves``), else ``service`` (a plain name, no
+    such variable, or another service's name: a variable inherited from elsewhere)."""
+    given = (os.environ if environ is None else environ).get(PROCESS_NAME_ENV, "")
+    try:
+        of, instance = keys.split_instance(given)
+    except ValueError:
+        return service
+    return given if of == service and instance else service
+
 
 def now_ns() -> int:
     """Acquisition time stamp: CLOCK_REALTIME in ns (hosts are synchronised by chrony)."""
@@ -69,7 +85,9 @@ class Node:
     session : zenoh.Session
         An open session (the node does not close it).
     service : str
-        Service name: its health key ``health/{service}`` and liveliness token ``alive/{service}``.
+        Service name (the catalog's). The node's ``name`` is that or, for an instance of it
+        (``process_name``), the instance's: its health key ``health/{name}``, Health's
+        ``service`` and liveliness token ``alive/{name}``.
     robot : str
         Robot name in ``softfuse/{robot}/...``.
     host : str
@@ -89,20 +107,21 @@ class Node:
         self.session = session
         self.devices = Devices()
         self.service = service
+        self.name = process_name(service)
         self.robot = robot
         self.host = host
         self.stats = MessageStats()
         self.stop = stop if stop is not None else threading.Event()
         self._started = time.monotonic()
         self._declared: list[Any] = []
-        self._health_pub = TypedPublisher(self, keys.health(service), Health)
+        self._health_pub = TypedPublisher(self, keys.health(self.name), Health)
         self._declared.append(self._health_pub)
         self._token = session.liveliness().declare_token(
-            keys.full_key(robot, keys.alive(service))
+            keys.full_key(robot, keys.alive(self.name))
         )
         self._declared.append(self._token)
         self._health_thread = threading.Thread(
-            target=self._health_loop, name=f"{service}-health", daemon=True
+            target=self._health_loop, name=f"{self.name}-health", daemon=True
         )
         self._error_log_times: dict[str, float] = {}
 
@@ -159,14 +178,14 @@ class Node:
         now = time.monotonic()
         if now - self._error_log_times.get(key, -1e9) >= 1.0:
             self._error_log_times[key] = now
-            log.warning("%s: " + fmt, self.service, *args)
+            log.warning("%s: " + fmt, self.name, *args)
 
     def health(self, roll: bool = False) -> Health:
         """The current Health message; ``roll`` closes the rate window (the 1 Hz loop does)."""
         snap = self.stats.snapshot()
         return Health(
             t_ns=self.now_ns(),
-            service=self.service,
+            service=self.name,
             host=self.host,
             pid=os.getpid(),
             uptime_s=time.monotonic() - self._started,
@@ -200,10 +219,10 @@ class Node:
         try:
             self.publish_health()
         except zenoh.ZError as exc:
-            log.warning("%s: final health not published: %s", self.service, exc)
+            log.warning("%s: final health not published: %s", self.name, exc)
         for item in reversed(self._declared):
             try:
                 item.undeclare()
             except zenoh.ZError as exc:
-                log.warning("%s: undeclare failed: %s", self.service, exc)
+                log.warning("%s: undeclare failed: %s", self.name, exc)
         self._declared.clear()

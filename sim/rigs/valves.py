@@ -1,12 +1,52 @@
-"""pi-low's chips: the MCP4728 driving the regulators, the ADS1263 reading their monitors."""
+"""pi-low's chips: the MCP4728 driving the regulators, the ADS1263 reading their monitors.
+
+One rig per valve service: the planar robot's follows ``sim/truth`` (``TruthFollower``), an
+arm's segment j's follows segment j's chambers in ``sim/chain_truth`` (``SegmentChambers``).
+"""
 
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING, Protocol
 
+from drivers.mcp4728 import MCP4728_ADDRESS
+from schemas import SegmentTruth
 from sim.devices.ads1263 import Ads1263Emulator
 from sim.devices.i2c_bus import EmulatedSMBus
-from sim.rigs.truth import TruthFollower
+
+if TYPE_CHECKING:  # the arm's follower, not imported for the planar robot's rig
+    from sim.rigs.chain_imu import ChainTruthFollower
+
+
+class _Chambers(Protocol):
+    """What has chamber pressures: sim.sensors.TrueState, schemas.SegmentTruth."""
+
+    pressure_pa: tuple[float, float, float]
+
+
+class ChamberSource(Protocol):
+    """Where the regulators' monitor outputs come from: the true chambers at a wall-clock
+    time [s since the epoch] (None before the first truth). ``sim.rigs.truth.TruthFollower``
+    (the planar joint) and ``SegmentChambers`` (an arm's segment) are ones."""
+
+    def state_at(self, t_s: float) -> _Chambers | None: ...
+
+
+class SegmentChambers:
+    """Segment ``j``'s chambers (1..N, from the base) in the newest ``sim/chain_truth``."""
+
+    def __init__(self, follower: ChainTruthFollower, j: int) -> None:
+        self.follower = follower
+        self.j = j
+
+    def state_at(self, t_s: float) -> SegmentTruth | None:
+        """The segment's newest truth (its pressures are held, not extrapolated: the world
+        publishes them at its control rate, well within the chambers' lag)."""
+        with self.follower.lock:
+            m = self.follower.truth
+        if m is None or len(m.segments) < self.j:
+            return None
+        return m.segments[self.j - 1]
 
 
 class _DacBus(EmulatedSMBus):
@@ -22,14 +62,15 @@ class _DacBus(EmulatedSMBus):
 
 
 class ValveRig:
-    """pi-low's chips: an MCP4728 on an emulated I2C bus, whose outputs set the simulated
-    regulators (``publish(set_points_pa)`` once all the regulator channels' outputs have been
-    updated since the last publication: once per transaction that writes them together, once
-    after the last of one-channel writes), and an ADS1263 reading the three regulators'
-    monitor outputs, which follow the simulated chamber pressures."""
+    """A valve service's chips: an MCP4728 on an emulated I2C bus (at ``dac_address``), whose
+    outputs set the simulated regulators (``publish(set_points_pa)`` once all the regulator
+    channels' outputs have been updated since the last publication: once per transaction that
+    writes them together, once after the last of one-channel writes), and an ADS1263 reading
+    the three regulators' monitor outputs, which follow ``truth``'s chamber pressures."""
 
-    def __init__(self, truth: TruthFollower, itv, monitor_inputs: list[int],  # noqa: ANN001
-                 dac_channels: list[int], publish) -> None:  # noqa: ANN001
+    def __init__(self, truth: ChamberSource, itv, monitor_inputs: list[int],  # noqa: ANN001
+                 dac_channels: list[int], publish,  # noqa: ANN001
+                 dac_address: int = MCP4728_ADDRESS) -> None:
         from sim.devices.mcp4728 import Mcp4728Emulator
 
         self.truth = truth
@@ -39,7 +80,9 @@ class ValveRig:
         self.publish = publish
         self._regulator_channels = frozenset(dac_channels)
         self._updated: set[int] = set()  # regulator outputs updated since the last publish
-        self.dac = Mcp4728Emulator(on_output=self._on_output)
+        # the address is 1100 A2 A1 A0: its low bits are the chip's address bits
+        self.dac = Mcp4728Emulator(address_bits=dac_address - MCP4728_ADDRESS,
+                                   on_output=self._on_output)
         self.bus = _DacBus(self.dac)
         self.adc = Ads1263Emulator(on_mux_write=self._refresh_monitors)
         self.spi = self
