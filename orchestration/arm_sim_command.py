@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import threading
 import time
 
@@ -176,6 +177,14 @@ def segment_valves(n: int, p_max_psi: float) -> dict[str, dict]:
 def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: str | None,
                 scenario_name: str | None, scenarios_file: str | None) -> int:
     robot, scenario = _arm_scenario(robot_file, scenario_name, scenarios_file)
+    with tempfile.TemporaryDirectory(prefix="softfuse-arm-sim-") as folder:
+        # the simulated host's chips stay powered for the run, whichever process drives them
+        return _run_arm_sim(robot, scenario, robot_file, duration_s, as_json, hosts_file,
+                            scenarios_file, str(folder))
+
+
+def _run_arm_sim(robot, scenario, robot_file: str, duration_s: float, as_json: bool,  # noqa: ANN001
+                 hosts_file: str | None, scenarios_file: str | None, power_dir: str) -> int:
     duration_s = min(duration_s, scenario.duration_s)
     deployment, source = load_deployment(hosts_file)
     sim_host = host_spec(deployment, "sim", source)
@@ -196,7 +205,7 @@ def run_arm_sim(robot_file: str, duration_s: float, as_json: bool, hosts_file: s
         params["chain_world"]["setpoints"] = "valves"  # what the valves' DACs set
     # every process's emulated devices are the arm's (chain_imu's and chain_wire's chips
     # follow its truth)
-    emulation = {"arm_scenario": scenario.name,
+    emulation = {"arm_scenario": scenario.name, "power_dir": power_dir,
                  **({"scenarios_file": str(scenarios_file)} if scenarios_file else {})}
     spec = msgspec.structs.replace(sim_host, services=list(params), emulated=True,
                                    params=params, emulation=emulation)

@@ -269,7 +269,7 @@ class ChainWorldService(Service):
         truth = self.true_robot
         plant = ChainPlant(truth.chain, truth.lags)
         suite = ChainSensorSuite(s.imu, s.wire if s.wires else None, s.mocap, s.timing,
-                                 s.duration_s, s.seed, plant.params)
+                                 s.duration_s, s.seed, plant.params, s.faults)
         steps = int(s.duration_s * s.control_rate_hz + 1e-9) + 1
         events = [(k / s.control_rate_hz, 2, "control", k, None) for k in range(steps)]
         sensors = tuple((kind, model) for kind, model, source in (

@@ -150,8 +150,10 @@ class EmulatedDevices(Devices):
         if self.service == "chain_imu":
             from sim.rigs.chain_imu import ChainImuRig
 
+            power_dir = Path(self.settings.power_dir) if self.settings.power_dir else None
             return ChainImuRig(self.arm, self._chain_truth_follower(),
-                               self.settings.scenarios_file or None).bus
+                               self.settings.scenarios_file or None,
+                               power_dir=power_dir).bus
         if self.service == "imu":
             from sim.rigs.imu import ImuRig
 

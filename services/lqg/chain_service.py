@@ -6,9 +6,10 @@ and a ``chain/reference`` has come): least-pressure inverse kinematics of the ti
 static and damping feedforward through the chambers' lag, gain-scheduled LQR, allocation per
 segment in [0, p_max]. Each step's set points go out as ``segment/{j}/valves/command``
 (PressureCommand, ``t_source_ns`` the newest sample behind the estimate). Until then, and
-while the estimate or the reference is older than ``stale_s``, it sends nothing: the valves'
-watchdog vents a silent controller (the valve services per segment are not built yet; in
-``softfuse sim --robot-file`` the simulated arm takes the commands as its set points).
+while the estimate or the reference is older than ``stale_s``, it sends nothing: each
+segment's valve service (``valves`` with ``segment = j``; ``valves.j`` on one host, as
+``softfuse sim --robot-file`` runs them) vents on its watchdog when its commands stop, and is
+armed again by the next.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from services.runtime.config import (
     parse_assignment,
 )
 from services.runtime.devices import devices_for
-from services.runtime.node import Node
+from services.runtime.node import Node, process_name
 from services.runtime.session import open_session
 from services.runtime.signals import stop_on_signals
 
@@ -152,7 +152,7 @@ def run_service(cls: type[Service], argv: list[str] | None = None) -> int:
     args = argument_parser(cls).parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
-        format=f"%(asctime)s {cls.NAME} %(levelname)s %(message)s",
+        format=f"%(asctime)s {process_name(cls.NAME)} %(levelname)s %(message)s",
         stream=sys.stderr,
     )
     try:
