@@ -6,8 +6,9 @@ accepts only the identities of its credentials file and applies these rules (zen
 
 * every identity may receive (egress) everything on ``softfuse/**``;
 * services may put, declare subscribers, liveliness tokens and queries on ``softfuse/**``,
-  except that only ``lqg`` may put on ``valves/command`` and none may put on ``valves/estop``;
-* operators may put on ``valves/estop`` and subscribe;
+  except that only ``lqg`` may put on ``valves/command``, only ``chain_lqg`` on an arm's
+  ``segment/{j}/valves/command``, and none on ``valves/estop`` or ``segment/{j}/valves/estop``;
+* operators may put on ``valves/estop`` and ``segment/{j}/valves/estop``, and subscribe;
 * readers (the laptop) may only subscribe.
 
 A put that no rule allows is dropped by the router: it never reaches the valves.
@@ -34,16 +35,18 @@ READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "livelin
 
 def access_control(services: tuple[str, ...] = SERVICES, operators: tuple[str, ...] = ("operator",),
                    readers: tuple[str, ...] = ("laptop",), commander: str = "lqg",
-                   identity: str = "usernames") -> dict:
+                   identity: str = "usernames", arm_commander: str = "chain_lqg") -> dict:
     """zenoh's ``access_control`` object for these identities.
 
     ``identity``: how a session proves who it is: ``usernames`` (user-password) or
-    ``cert_common_names`` (mutual TLS: its certificate's CN).
+    ``cert_common_names`` (mutual TLS: its certificate's CN). ``commander`` alone may command
+    the robot's valves, ``arm_commander`` alone an arm's segments' valves.
     """
     if identity not in ("usernames", "cert_common_names"):
         raise ValueError(f"identity must be usernames or cert_common_names, got {identity!r}")
     everyone = list(services) + list(operators) + list(readers)
     not_commander = [s for s in services if s != commander]
+    not_arm_commander = [s for s in services if s != arm_commander]
     rules = [
         {"id": "receive", "permission": "allow", "flows": ["egress"],
          "messages": ALL_MESSAGES, "key_exprs": ["softfuse/**"]},
@@ -52,17 +55,22 @@ def access_control(services: tuple[str, ...] = SERVICES, operators: tuple[str, .
         {"id": "read", "permission": "allow", "flows": ["ingress"],
          "messages": READ_MESSAGES, "key_exprs": ["softfuse/**"]},
         {"id": "estop", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put"], "key_exprs": ["softfuse/*/valves/estop"]},
+         "messages": ["put"], "key_exprs": ["softfuse/*/valves/estop",
+                                            "softfuse/*/segment/*/valves/estop"]},
         {"id": "no-command", "permission": "deny", "flows": ["ingress"],
          "messages": ["put", "delete"], "key_exprs": ["softfuse/*/valves/command"]},
+        {"id": "no-segment-command", "permission": "deny", "flows": ["ingress"],
+         "messages": ["put", "delete"], "key_exprs": ["softfuse/*/segment/*/valves/command"]},
         {"id": "no-estop", "permission": "deny", "flows": ["ingress"],
-         "messages": ["put", "delete"], "key_exprs": ["softfuse/*/valves/estop"]},
+         "messages": ["put", "delete"], "key_exprs": ["softfuse/*/valves/estop",
+                                                      "softfuse/*/segment/*/valves/estop"]},
     ]
     subjects = [{"id": name, identity: [name]} for name in everyone]
     policies = [
         {"rules": ["receive"], "subjects": everyone},
         {"rules": ["service", "no-estop"], "subjects": list(services)},
         {"rules": ["no-command"], "subjects": not_commander},
+        {"rules": ["no-segment-command"], "subjects": not_arm_commander},
         {"rules": ["read", "estop"], "subjects": list(operators)},
         {"rules": ["read"], "subjects": list(readers)},
     ]

@@ -191,3 +191,79 @@ def test_certificates_chain_to_the_ca_and_carry_the_names_given(tmp_path):
     assert len({k.public_numbers() for k in public_keys}) == 4  # a key of its own each
     for name in ("ca", "router", "lqg", "laptop"):
         assert stat.S_IMODE(os.stat(d / f"{name}.key").st_mode) == 0o600, name
+
+
+def test_only_chain_lqg_commands_an_arms_segment_and_only_operators_stop_it(tmp_path):
+    """An arm's segment valves (``valves`` with segment = 1, keys segment/1/valves/*): the
+    planar controller, the fusion and the laptop cannot command them, a service cannot stop
+    them; chain_lqg arms them and an operator's segment estop stops them (user-password)."""
+    from conftest import free_port
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    secrets_dir = tmp_path / "acl"
+    write_acl(secrets_dir)
+    router = _spawn("router", "--listen", endpoint,
+                    "--credentials", str(secrets_dir / "credentials.txt"),
+                    "--access-control", str(secrets_dir / "access_control.json5"))
+    procs = [router]
+    statuses: list[ValveStatus] = []
+    lock = threading.Lock()
+
+    def on_status(sample: zenoh.Sample) -> None:
+        m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            statuses.append(m)
+
+    def latest() -> ValveStatus | None:
+        with lock:
+            return statuses[-1] if statuses else None
+
+    def command_for(pub, seconds: float, psi: float) -> None:  # noqa: ANN001
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            t = time.time_ns()
+            pub.put(encode(PressureCommand(t_ns=t, pressure_pa=(0.0, 0.0, psi * PSI_TO_PA),
+                                           t_source_ns=t)))
+            time.sleep(0.01)
+
+    def session(name: str) -> zenoh.Session:
+        return open_session(ZenohSettings(mode="client", connect=[endpoint],
+                                          **_identity("usrpwd", name, secrets_dir)))
+
+    try:
+        assert wait_for_tcp(endpoint, 10.0, threading.Event())
+        valves = subprocess.Popen(
+            [sys.executable, "-m", "sim.emulated_host", "valves", "--robot", ROBOT, "--mode",
+             "client", "--connect", endpoint, "--set", "segment=1",
+             *_flags("usrpwd", "valves", secrets_dir)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        procs.append(valves)
+        command_key = keys.full_key(ROBOT, keys.segment_valves(1, "command"))
+        estop_key = keys.full_key(ROBOT, keys.segment_valves(1, "estop"))
+        with session("laptop") as laptop, session("fusion") as fusion, \
+                session("lqg") as lqg, session("chain_lqg") as chain_lqg, \
+                session("operator") as operator:
+            sub = laptop.declare_subscriber(
+                keys.full_key(ROBOT, keys.segment_valves(1, "status")), on_status)
+            assert wait_until(lambda: latest() is not None, 15.0)
+            for intruder in (laptop, fusion, lqg):   # lqg commands the planar robot only
+                command_for(intruder.declare_publisher(command_key), 1.0, 20.0)
+                assert latest().state == ValveState.VENTED, intruder
+                assert latest().output_pa == (0.0, 0.0, 0.0)
+            fusion.declare_publisher(estop_key).put(encode(EStop(
+                t_ns=time.time_ns(), action=EStopAction.ENGAGE, operator="mallory",
+                reason="test")))
+            command_for(chain_lqg.declare_publisher(command_key), 2.5, 10.0)
+            assert latest().state == ValveState.ARMED
+            assert latest().output_pa[2] == pytest.approx(10 * PSI_TO_PA, rel=1e-3)
+            operator.declare_publisher(estop_key).put(encode(EStop(
+                t_ns=time.time_ns(), action=EStopAction.ENGAGE, operator="alice",
+                reason="test")))
+            assert wait_until(lambda: latest().state == ValveState.ESTOP, 3.0)
+            sub.undeclare()
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                _stop(p)
