@@ -240,7 +240,8 @@ def build_parser(describe_services: bool = False) -> argparse.ArgumentParser:
                         "against sim/chain_truth), the direction and the errors, and the tip's "
                         "error; not with --rig or --params")
 
-    for name, text in (("reference", "ask the controller for an angle or chamber pressures"),
+    for name, text in (("reference", "ask the controller for an angle or chamber pressures "
+                                     "(an arm: a tip position or every segment's bend)"),
                        ("estop", "engage (or --rearm) the valves' emergency stop")):
         q = sub.add_parser(name, help=text)
         q.set_defaults(handler=_reference if name == "reference" else _estop)
@@ -252,6 +253,11 @@ def build_parser(describe_services: bool = False) -> argparse.ArgumentParser:
             q.add_argument("--angle-deg", type=float, metavar="DEG", help="closed loop: q_ref")
             q.add_argument("--pressure-psi", type=float, nargs=3, metavar=("P1", "P2", "P3"),
                            help="open loop: chamber pressures")
+            q.add_argument("--tip-m", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                           help="an arm (chain_lqg): the tip's position [m] in the base frame")
+            q.add_argument("--bends-deg", type=float, nargs="+", metavar="DEG",
+                           help="an arm (chain_lqg): every segment's bend and bending "
+                                "direction [deg], from the base: B1 D1 B2 D2 ...")
             q.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
         else:
             q.add_argument("--rearm", action="store_true", help="leave the emergency stop")
@@ -428,7 +434,8 @@ def _reference(args: argparse.Namespace) -> int:
     from orchestration.operator_commands import run_reference
 
     return run_reference(args.connect or [DEFAULT_ROUTER_ENDPOINT], args.robot, args.angle_deg,
-                         args.pressure_psi, args.duration, identity_from_args(args))
+                         args.pressure_psi, args.duration, identity_from_args(args),
+                         args.tip_m, args.bends_deg)
 
 
 def _estop(args: argparse.Namespace) -> int:

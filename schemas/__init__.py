@@ -13,6 +13,7 @@ from schemas.messages import (
     MAX_SEGMENTS,
     ChainEstimate,
     ChainReference,
+    ChainReferenceMode,
     EstimatorName,
     EStop,
     EStopAction,
@@ -27,6 +28,7 @@ from schemas.messages import (
     Reference,
     ReferenceMode,
     SegmentEstimate,
+    SegmentReference,
     SegmentTruth,
     SegmentWires,
     SensorReport,
@@ -40,10 +42,11 @@ from schemas.messages import (
 )
 
 __all__ = [
-    "ALL_MESSAGES", "MAX_SEGMENTS", "ChainEstimate", "ChainReference", "EStop", "EStopAction",
-    "EstimatorName", "Health", "ImuAngles", "ImuRaw", "Message", "MocapAngle", "MocapPose",
-    "PressureCommand", "PressureMeasured", "Reference", "ReferenceMode", "SchemaError",
-    "SegmentEstimate", "SegmentTruth", "SegmentWires", "SensorReport", "SensorStatus",
-    "SimChainTruth", "SimTruth", "StateEstimate", "ValveState", "ValveStatus", "WireSample",
-    "decode", "decode_as", "encode", "keys",
+    "ALL_MESSAGES", "MAX_SEGMENTS", "ChainEstimate", "ChainReference", "ChainReferenceMode",
+    "EStop", "EStopAction", "EstimatorName", "Health", "ImuAngles", "ImuRaw", "Message",
+    "MocapAngle", "MocapPose", "PressureCommand", "PressureMeasured", "Reference",
+    "ReferenceMode", "SchemaError", "SegmentEstimate", "SegmentReference", "SegmentTruth",
+    "SegmentWires", "SensorReport", "SensorStatus", "SimChainTruth", "SimTruth",
+    "StateEstimate", "ValveState", "ValveStatus", "WireSample", "decode", "decode_as", "encode",
+    "keys",
 ]

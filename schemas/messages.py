@@ -371,11 +371,40 @@ class SimTruth(Message, kw_only=True):
     command_pa: Vec3  # [Pa] regulator set points p1, p2, p3 the plant is following
 
 
-class ChainReference(Message, kw_only=True):
-    """Where an arm's tip is asked to be (key ``chain/reference``), in the base frame."""
+class ChainReferenceMode(enum.StrEnum):
+    """What a ``ChainReference`` prescribes."""
 
-    tip_position_m: Vec3  # [m] the tip reference x, y, z
-    tip_velocity_mps: Vec3  # [m/s] its rate of change (the controller's feedforward)
+    TIP = "tip"  # the tip's position (the controller's inverse kinematics finds the bends)
+    BENDS = "bends"  # every segment's bend, directly
+
+
+class SegmentReference(msgspec.Struct, kw_only=True):
+    """One segment of a ``ChainReference`` in mode bends: its bending components and rates."""
+
+    bend_x_rad: float  # [rad] reference bending component Dx
+    bend_y_rad: float  # [rad] reference bending component Dy
+    rate_x_rps: float = 0.0  # [rad/s] its rate (the controller's feedforward)
+    rate_y_rps: float = 0.0  # [rad/s]
+
+    def __post_init__(self) -> None:
+        _require_finite(self)
+
+
+#: a chain reference's segments, base first: 0 (mode tip) to MAX_SEGMENTS of them
+SegmentReferences = Annotated[list[SegmentReference], msgspec.Meta(max_length=MAX_SEGMENTS)]
+
+
+class ChainReference(Message, kw_only=True):
+    """What an arm is asked to do (key ``chain/reference``), in the base frame: its tip's
+    position (mode tip) or every segment's bend (mode bends: ``segments``, one per segment
+    from the base). ``mode`` and ``segments`` were added with defaults: a reference from
+    before them is a tip reference."""
+
+    tip_position_m: Vec3 = (0.0, 0.0, 0.0)  # [m] the tip reference x, y, z (mode tip)
+    tip_velocity_mps: Vec3 = (0.0, 0.0, 0.0)  # [m/s] its rate of change (feedforward)
+    mode: ChainReferenceMode = ChainReferenceMode.TIP
+    segments: SegmentReferences = []  # mode bends: one per segment, from the base (the
+    #: controller drops a bends reference of another number of segments than its arm's)
 
 
 class SegmentTruth(msgspec.Struct, kw_only=True):

@@ -76,7 +76,7 @@ def test_an_operator_drives_the_valves_through_lqg_and_stops_them(endpoint):
                 entity.undeclare()
         bad = _spawn("reference", *common, "--angle-deg", "10", "--pressure-psi", "1", "1", "1")
         out, _ = bad.communicate(timeout=20)
-        assert bad.returncode == 2 and "give --angle-deg or --pressure-psi" in out
+        assert bad.returncode == 2 and "give one of --angle-deg, --pressure-psi" in out
         assert "Traceback" not in out
     finally:
         for p in reversed(procs):

@@ -1,10 +1,13 @@
-"""The chain controller service: an arm's tip toward chain/reference (issue 17, item 5 running).
+"""The chain controller service: an arm toward chain/reference (issue 17, item 5 running).
 
 Runs ``services.lqg.chain_control.ChainController`` for the arm of a robot file (the robot
 file's model, not the truth) on every ``chain/estimate`` (once its rest calibration is done
-and a ``chain/reference`` has come): least-pressure inverse kinematics of the tip reference,
-static and damping feedforward through the chambers' lag, gain-scheduled LQR, allocation per
-segment in [0, p_max]. Each step's set points go out as ``segment/{j}/valves/command``
+and a ``chain/reference`` has come). A tip reference (mode ``tip``): least-pressure inverse
+kinematics of the tip, then as for bends; a bends reference (mode ``bends``: every segment's
+(Dx, Dy) and rates, ``softfuse reference --bends-deg``): static and damping feedforward
+through the chambers' lag, gain-scheduled LQR, allocation per segment in [0, p_max]. A bends
+reference with another number of segments than the robot file's is dropped and counted
+(``reference_segments_mismatch``). Each step's set points go out as ``segment/{j}/valves/command``
 (PressureCommand, ``t_source_ns`` the newest sample behind the estimate). Until then, and
 while the estimate or the reference is older than ``stale_s``, it sends nothing: each
 segment's valve service (``valves`` with ``segment = j``; ``valves.j`` on one host, as
@@ -21,7 +24,14 @@ import time
 import msgspec
 import numpy as np
 
-from schemas import ChainEstimate, ChainReference, Message, PressureCommand, keys
+from schemas import (
+    ChainEstimate,
+    ChainReference,
+    ChainReferenceMode,
+    Message,
+    PressureCommand,
+    keys,
+)
 from services.lqg.chain_control import ChainController, ChainControlSettings
 from services.runtime import Service, run_service
 from services.runtime.robot_file import load_robot
@@ -46,8 +56,8 @@ class ChainLqgService(Service):
     """chain/estimate and chain/reference -> segment/{j}/valves/command."""
 
     NAME = "chain_lqg"
-    DESCRIPTION = ("Steer an arm's tip: chain/estimate and chain/reference -> "
-                   "segment/*/valves/command.")
+    DESCRIPTION = ("Steer an arm (its tip, or every segment's bend): chain/estimate and "
+                   "chain/reference -> segment/*/valves/command.")
     Params = ChainLqgParams
 
     def __init__(self, node, params: ChainLqgParams) -> None:  # noqa: ANN001
@@ -67,6 +77,11 @@ class ChainLqgService(Service):
     def _on_message(self, _key: str, m: Message) -> None:
         with self.lock:
             if isinstance(m, ChainReference):
+                if m.mode == ChainReferenceMode.BENDS and len(m.segments) != self.n:
+                    self.node.stats.count("reference_segments_mismatch")
+                    log.warning("chain/reference names %d segments, the arm has %d: dropped",
+                                len(m.segments), self.n)
+                    return
                 self.reference = m
             elif isinstance(m, ChainEstimate) and len(m.segments) == self.n:
                 self.estimate = m
@@ -88,9 +103,15 @@ class ChainLqgService(Service):
             stepped_ns = est.t_ns
             q = np.array([c for s in est.segments for c in (s.bend_x_rad, s.bend_y_rad)])
             qd = np.array([c for s in est.segments for c in (s.rate_x_rps, s.rate_y_rps)])
-            set_points = self.controller.command(
-                est.t_ns * NS, q, qd, np.array(ref.tip_position_m),
-                np.array(ref.tip_velocity_mps))
+            if ref.mode == ChainReferenceMode.BENDS:
+                set_points = self.controller.command_bends(
+                    est.t_ns * NS, q, qd,
+                    np.array([c for r in ref.segments for c in (r.bend_x_rad, r.bend_y_rad)]),
+                    np.array([c for r in ref.segments for c in (r.rate_x_rps, r.rate_y_rps)]))
+            else:
+                set_points = self.controller.command(
+                    est.t_ns * NS, q, qd, np.array(ref.tip_position_m),
+                    np.array(ref.tip_velocity_mps))
             t_ns = time.time_ns()
             for j, pub in enumerate(self.commands):
                 pub.put(PressureCommand(t_ns=t_ns,
