@@ -670,7 +670,12 @@ class ChainEstimator:
         run's first sample, for ``stuck_after_s`` or more (counted in
         ``counters["repeated"]``). ``last`` and ``since`` updated; None (the sample dropped,
         counted) when no row is left."""
-        same = ok & (rows == last).all(axis=1)
+        same = (rows == last).all(axis=1)
+        if ok is self._all_rows and not same.any():   # the common case, made cheap
+            last[:] = rows
+            since[:] = t_s
+            return ok
+        same &= ok
         changed = ok & ~same
         last[changed] = rows[changed]
         since[changed] = t_s
