@@ -184,6 +184,23 @@ def test_bench_chain_json_has_a_row_per_n(tmp_path: Path) -> None:
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.timeout(240)
+def test_bench_chain_measures_the_sims_latencies_as_a_process_of_its_own(tmp_path: Path) -> None:
+    """--chain-sim S: softfuse sim --robot-file of the N-segment arm on its circle, on a router
+    port of its own: acquisition -> estimate and -> DAC written, p50 <= p99, in the JSON."""
+    done = subprocess.run(
+        [sys.executable, "-m", "orchestration.cli", "bench", "--chain", "--json",
+         "--chain-max-n", "1", "--chain-duration", "3", "--chain-sim", "4",
+         "--png", str(tmp_path / "cost.png")],
+        capture_output=True, text=True, timeout=220, check=False)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(done.stdout)["rows"][0]
+    latency = row["sim"]["latency_ms"]
+    for name in ("estimate", "command"):
+        assert 0.0 < latency[f"{name}_p50"] <= latency[f"{name}_p99"] < 1000.0, row["sim"]
+    assert row["sim"]["tip_tracking_rmse_mm"] is not None
+
+
 def test_bench_chain_refuses_arguments_out_of_range() -> None:
     code, _, err = _main("bench", "--chain", "--chain-max-n", "5")
     assert code == 2 and "max_n must be 1 to 4" in err
