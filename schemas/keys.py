@@ -259,8 +259,14 @@ def message_type(key: str) -> type[Message]:
     ------
     KeyError
         If no registry pattern matches the key, or a ``segment/{j}/...`` key's j is not
-        "1" .. "4".
+        "1" .. "4", or a chunk of it is a wildcard (``*``, ``**``, ``$*``): a put on a key
+        expression reaches every subscriber it intersects (a put on
+        ``softfuse/**/valves/command`` would reach the valves of every robot, and past an
+        access-control rule that names ``softfuse/*/valves/command``, which does not include
+        it), so no sample of a wildcard key is taken as a message.
     """
+    if any("*" in chunk for chunk in key.split("/")):
+        raise KeyError(f"{key!r} is a key expression with wildcards, not a sample's key")
     relative = relative_key(key)
     for pattern, cls in REGISTRY.items():
         if _matches(pattern, relative):

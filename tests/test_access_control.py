@@ -111,6 +111,11 @@ def test_only_the_authorised_identities_reach_the_valves(mode, tmp_path):
                 command_for(intruder.declare_publisher(command_key), 1.0, 20.0)
                 assert latest().state == ValveState.VENTED
                 assert latest().output_pa == (0.0, 0.0, 0.0)
+            # nor on a key expression that includes valves/command: no rule names it, and the
+            # valves refuse a sample of a wildcard key
+            command_for(fusion.declare_publisher("softfuse/**/valves/command"), 1.0, 20.0)
+            assert latest().state == ValveState.VENTED
+            assert latest().output_pa == (0.0, 0.0, 0.0)
             # nor stop them: only operators put on valves/estop
             estop = EStop(t_ns=time.time_ns(), action=EStopAction.ENGAGE, operator="mallory",
                           reason="test")
@@ -251,6 +256,13 @@ def test_only_chain_lqg_commands_an_arms_segment_and_only_operators_stop_it(tmp_
             for intruder in (laptop, fusion, lqg):   # lqg commands the planar robot only
                 command_for(intruder.declare_publisher(command_key), 1.0, 20.0)
                 assert latest().state == ValveState.VENTED, intruder
+                assert latest().output_pa == (0.0, 0.0, 0.0)
+            # nor on a key expression that includes the segment's (no rule names it: the
+            # valves refuse a sample of a wildcard key)
+            for wild in ("softfuse/**/segment/1/valves/command",
+                         f"softfuse/{ROBOT}/segment/*/valves/command"):
+                command_for(fusion.declare_publisher(wild), 1.0, 20.0)
+                assert latest().state == ValveState.VENTED, wild
                 assert latest().output_pa == (0.0, 0.0, 0.0)
             fusion.declare_publisher(estop_key).put(encode(EStop(
                 t_ns=time.time_ns(), action=EStopAction.ENGAGE, operator="mallory",

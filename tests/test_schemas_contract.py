@@ -15,6 +15,7 @@ from schemas import (
     ALL_MESSAGES,
     MAX_SEGMENTS,
     ChainEstimate,
+    PressureCommand,
     SchemaError,
     SegmentEstimate,
     SegmentWires,
@@ -469,3 +470,14 @@ def test_property_decode_encode_round_trip(cls, data):
     assert decode_as(cls, encoded) == message
     # a generic MessagePack writer given the same plain dict writes the very same bytes
     assert msgpack.packb(msgspec.to_builtins(message)) == encoded
+
+
+@pytest.mark.parametrize("key", ["softfuse/**/valves/command", "softfuse/*/valves/command",
+                                 "softfuse/trunk/segment/*/valves/command",
+                                 "softfuse/**/segment/1/valves/command",
+                                 "softfuse/trunk/valves/comm$*"])
+def test_a_sample_on_a_wildcard_key_is_not_a_message(key):
+    """A put on a key expression reaches every subscriber it intersects, past access-control
+    rules that name the concrete pattern: such a sample is refused, whatever it carries."""
+    with pytest.raises(SchemaError, match="wildcards"):
+        decode(key, encode(EXAMPLES[PressureCommand]))
