@@ -16,9 +16,11 @@ from typing import Any
 
 import msgspec
 
+from drivers.ads1263 import HAT_CS_PIN
+from drivers.mcp4728 import MCP4728_ADDRESS
 from orchestration.catalog import SERVICES, UnknownService
 from orchestration.supervisor import RestartPolicy
-from schemas import keys
+from schemas import MAX_SEGMENTS, keys
 from schemas.config_files import ConfigError, assignments, convert_config, read_toml
 from services.runtime.config import ZenohSettings
 
@@ -90,7 +92,41 @@ def host_spec(deployment: Deployment, host: str, source: str) -> HostSpec:
         raise ConfigError(source, field, f"{', '.join(map(repr, repeated))} listed twice: "
                           "expected each process once (instances of one service: "
                           "'valves.1', 'valves.2')")
+    _check_valve_instances(spec, host, source)
     return spec
+
+
+def _check_valve_instances(spec: HostSpec, host: str, source: str) -> None:
+    """Several valve services on one host (``valves.1``, ``valves.2``, ...) each drive one
+    segment of an arm through chips of their own: each needs its own ``params`` table with a
+    segment 1..4 no other has, a DAC (``dac_bus``, ``dac_address``) no other writes and, on a
+    real bus, a monitor ADC (``adc_bus`` and its CS line) no other reads. Else a ConfigError
+    naming the field: two of them on one MCP4728 would fight over its outputs, a watchdog vent
+    of one undoing the other's commands a hundred times a second."""
+    valves = [name for name in spec.services if keys.split_instance(name)[0] == "valves"]
+    if len(valves) < 2:
+        return
+    taken: dict[tuple[str, object], str] = {}
+    for name in valves:
+        params = spec.params.get(name, {})
+        at = f'hosts.{host}.params."{name}"'
+        segment = params.get("segment", 0)
+        if not (isinstance(segment, int) and 1 <= segment <= MAX_SEGMENTS):
+            raise ConfigError(source, f"{at}.segment", f"{len(valves)} valve services on one "
+                              f"host each drive one segment: expected 1..{MAX_SEGMENTS}, got "
+                              f"{segment!r}")
+        lines = params.get("adc_lines", {})
+        claims = [("segment", segment),
+                  ("dac", (params.get("dac_bus", "emulated"),
+                           params.get("dac_address", MCP4728_ADDRESS)))]
+        if params.get("adc_bus", "emulated") != "emulated":
+            claims.append(("adc", (params["adc_bus"], lines.get("cs_pin", HAT_CS_PIN))))
+        for claim in claims:
+            other = taken.setdefault(claim, name)
+            if other != name:
+                what = {"segment": "segment", "dac": "dac_address", "adc": "adc_lines"}[claim[0]]
+                raise ConfigError(source, f"{at}.{what}", f"{claim[1]!r} is {other}'s too: "
+                                  "expected each valve service its own")
 
 
 def service_command(deployment: Deployment, host: str, spec: HostSpec, name: str) -> list[str]:

@@ -261,3 +261,35 @@ def test_the_world_takes_the_valves_set_points_closed_loop_only():
     assert done.returncode == 2, done.stderr
     assert "setpoints: scenario 'arm3_open' is open loop" in done.stderr, done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("params, field, says", [
+    ("", 'params."valves.2".segment', "each drive one segment: expected 1..4, got 0"),
+    ("segment = 1", 'params."valves.2".segment', "1 is valves.1's too"),
+    ("segment = 2", 'params."valves.2".dac_address', "('emulated', 96) is valves.1's too"),
+    ('segment = 2\ndac_address = 0x61\nadc_bus = "/dev/spidev0.0"\n'
+     '[hosts.pi.params."valves.3"]\nsegment = 3\ndac_address = 0x62\n'
+     'adc_bus = "/dev/spidev0.0"', 'params."valves.3".adc_lines',
+     "('/dev/spidev0.0', 22) is valves.2's too"),
+])
+def test_valve_instances_on_one_host_each_need_their_own_segment_and_chips(tmp_path, params,
+                                                                            field, says):
+    """Two valve services on one MCP4728 would fight over its outputs (one's watchdog vent
+    undoing the other's commands): several on one host each name a segment, a DAC and (on a
+    real SPI bus) a monitor ADC no other has."""
+    path = tmp_path / "hosts.toml"
+    path.write_text(f"""\
+robot = "inst"
+[hosts.pi]
+services = ["valves.1", "valves.2", "valves.3"]
+zenoh = {{ mode = "client", connect = ["tcp/127.0.0.1:7447"] }}
+[hosts.pi.params."valves.1"]
+segment = 1
+[hosts.pi.params."valves.2"]
+{params}
+""")
+    deployment, source = load_deployment(path)
+    with pytest.raises(ConfigError) as info:
+        host_spec(deployment, "pi", source)
+    assert info.value.field == f"hosts.pi.{field}", info.value
+    assert says in info.value.problem, info.value.problem
