@@ -159,6 +159,29 @@ def latest_reading_index(stamps_s: np.ndarray, ticks_s: np.ndarray) -> tuple[np.
     return order, latest
 
 
+def rest_mean(values: list, what: str, scenario_name: str, calibration_s: float) -> np.ndarray:
+    """Each device's mean (D, 3) of the rest readings ``values`` (R of (D, 3)) over its finite
+    rows (a device out during the rest: sim.chain_faults' dropout, leaves its rows NaN).
+
+    Raises
+    ------
+    ValueError
+        No reading at all, or a device without a finite one, at or before calibration_s
+        (named: ``what``, the scenario, the time).
+    """
+    if not values:
+        raise ValueError(f"{scenario_name}: no {what} reading at or before calibration_s "
+                         f"({calibration_s} s) to take the rest from")
+    stacked = np.array(values, dtype=float)
+    finite = np.isfinite(stacked).all(axis=2)                        # (R, D)
+    if not finite.any(axis=0).all():
+        silent = [int(d) for d in np.flatnonzero(~finite.any(axis=0))]
+        raise ValueError(f"{scenario_name}: {what} rows {silent} have no reading at or before "
+                         f"calibration_s ({calibration_s} s) to take the rest from")
+    total = np.where(finite[:, :, None], stacked, 0.0).sum(axis=0)
+    return total / finite.sum(axis=0)[:, None]
+
+
 def held_where_missing(values: np.ndarray, before: np.ndarray) -> np.ndarray:
     """``values`` (R, D, 3) in time order with every device's non-finite row (a device out:
     sim.chain_faults' dropout) replaced by its last finite one, ``before`` (D, 3) where it has
@@ -204,11 +227,8 @@ def accel_baseline(scenario: ScoredArm, run: OpenLoopRun, ticks: np.ndarray,
     g = np.asarray(robot.chain.gravity_mps2, dtype=float)
     g_hat = g / np.linalg.norm(g)
     rows = [r for r in run.imu if r is not None]
-    resting = [r.accel_mps2[1:] for r in rows if r.t_stamp_s <= calibration_s]
-    if not resting:
-        raise ValueError(f"{scenario.name}: no IMU reading at or before calibration_s "
-                         f"({calibration_s} s) to take the rest from")
-    rest = np.mean(resting, axis=0)
+    rest = rest_mean([r.accel_mps2[1:] for r in rows if r.t_stamp_s <= calibration_s],
+                     "IMU", scenario.name, calibration_s)
     mounts = np.array([smallest_rotation(rest[j], -g_hat) for j in range(n)])
     order, latest = latest_reading_index([r.t_stamp_s for r in rows], ticks)
     accel = held_where_missing(

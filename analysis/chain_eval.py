@@ -40,7 +40,7 @@ from collections.abc import Iterable
 import msgspec
 import numpy as np
 
-from analysis.chain_baselines import ScoredArm, accel_baseline, held_where_missing
+from analysis.chain_baselines import ScoredArm, accel_baseline, held_where_missing, rest_mean
 from analysis.chain_pipeline import StampOrderedFeed, WorldPiece, WorldPieces, world_pieces
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
 from services.runtime.robot_file import Robot
@@ -165,7 +165,8 @@ def wire_baseline(scenario: ScoredArm, run: OpenLoopRun, ticks: np.ndarray,
     rows = [r for r in (run.wire or []) if r is not None]
     if not rows:
         raise ValueError(f"{scenario.name}: no wires to invert (wires = false)")
-    rest = np.mean([r.lengths_m for r in rows if r.t_stamp_s <= calibration_s], axis=0)
+    rest = rest_mean([r.lengths_m for r in rows if r.t_stamp_s <= calibration_s], "wire",
+                     scenario.name, calibration_s)
     latest = _latest(_readings(run), "wire", ticks)
     readings = [r for r in latest if r is not None]
     # a segment whose wires are out (NaN: a dropout) holds its last lengths, alone as it is

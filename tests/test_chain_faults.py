@@ -208,3 +208,30 @@ def test_the_fusion_leaves_out_every_stuck_imus_repeats_and_holds_its_bends(stuc
     for with_fault, without in zip(faulty["segments"], clean["segments"], strict=True):
         assert with_fault["bend_rmse_deg"] <= 0.3, faulty["segments"]
         assert with_fault["bend_rmse_deg"] <= without["bend_rmse_deg"] + 0.15
+
+
+def test_a_device_out_during_the_rest_leaves_the_baselines_its_other_readings():
+    """An end IMU and a segment's wires silent during the rest calibration: the single-sensor
+    baselines take the rest from the finite readings (their scores stay finite); the fusion
+    runs on as it does."""
+    base = chain_scenario_named("arm3_end3_dropout_4s", FAULTS_FILE)
+    scenario = msgspec.structs.replace(base, name="rest_dropout", duration_s=8.0, faults=(
+        ChainFault(sensor="imu.end2", kind="dropout", from_s=0.3, for_s=0.5),
+        ChainFault(sensor="wire.1", kind="dropout", from_s=0.2, for_s=0.4)))
+    result = evaluate_chain(scenario)
+    for kind in ("wires", "accel"):
+        assert all(np.isfinite(s["bend_rmse_deg"]) for s in result["baselines"][kind][
+            "segments"]), result["baselines"]
+    assert all(s["bend_rmse_deg"] < 0.5 for s in result["segments"]), result["segments"]
+
+
+def test_a_rest_without_a_devices_reading_is_named():
+    from analysis.chain_baselines import rest_mean
+
+    with pytest.raises(ValueError, match="no wire reading at or before calibration_s"):
+        rest_mean([], "wire", "arm", 1.5)
+    rows = [np.array([[1.0, 1.0, 1.0], [np.nan] * 3])] * 3
+    with pytest.raises(ValueError, match=r"wire rows \[1\] have no reading"):
+        rest_mean(rows, "wire", "arm", 1.5)
+    np.testing.assert_array_equal(rest_mean(rows[:1] + [np.ones((2, 3))], "wire", "arm", 1.5),
+                                  np.ones((2, 3)))
