@@ -174,7 +174,8 @@ def _world_process(world: OpenLoopWorld, stamps_after: tuple[np.ndarray, np.ndar
 
 class WorldPieces:
     """The world's pieces in order (iterate once), and ``after_result``: ``after`` of the
-    whole run, set once the last piece has been taken (None without ``after``)."""
+    whole run, set once the pieces are exhausted (the iteration has ended; None before, and
+    without ``after``)."""
 
     def __init__(self, produce: Callable[[WorldPieces], Iterator[WorldPiece]]) -> None:
         self.after_result: object = None
@@ -256,7 +257,8 @@ def _received_or_failed(receiver, what: str) -> object:  # noqa: ANN001 - a Conn
     try:
         return receiver.recv()
     except EOFError:
-        raise RuntimeError(f"{what} ended before its last piece (see its error above)") from None
+        raise RuntimeError(f"{what} ended before its last message (see its error above)"
+                           ) from None
 
 
 class StampOrderedFeed:

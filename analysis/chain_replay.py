@@ -442,6 +442,7 @@ def replay_arm(path: str | Path, robot: Robot, settings: ChainFusionSettings | N
             "counters": {"dropped": dict(est.counters["dropped"]),
                          "partial": dict(est.counters["partial"]),
                          "late": est.counters["late"],
+                         "repeated": dict(est.counters["repeated"]),
                          "partial_rounds": fused.partial_rounds}})
         summary["replayed"] = replayed
     else:

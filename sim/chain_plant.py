@@ -603,7 +603,7 @@ def fastest_pole_rps(params: ChainParameters) -> float:
     """The largest |lambda| [1/s] of the chain's linearisation at rest (q_dot = 0, no
     pressure) with every segment bent by POLE_BENDS_RAD toward POLE_DIRECTIONS_RAD (the
     straight pose included): the compiled kernel's Jacobian by central differences
-    (``_linearisation``), model.chain_dynamics.linearise's to ~1e-8 relative
+    (``_linearisation``), model.chain_dynamics.linearise's to 1e-6 relative
     (tests/test_chain_sim.py), at a fraction of its cost."""
     n = params.n_segments
     seg = segment_constants(params, (PneumaticLag(),) * n)

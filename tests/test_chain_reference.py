@@ -59,8 +59,8 @@ def _still_arm(t_ns: int, seq: int) -> ChainEstimate:
 @pytest.mark.timeout(180)
 def test_the_controller_follows_the_operators_bends_and_drops_a_wrong_arm():
     """chain_lqg (arm3) on a still arm's estimates: ``softfuse reference --bends-deg`` of one
-    segment (another arm's, as a bends reference of no segment would be) is dropped and
-    counted (no command); of three segments bending toward 120, 240
+    segment (another arm's, as a bends reference of no segment would be), or asking a segment
+    for 95 deg, is dropped and counted (no command); of three segments bending toward 120, 240
     and 0 deg, each segment's highest chamber is the one the model's static pressures for that
     bend load most; ``--tip-m`` then steers the tip as before (commands flow)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -103,6 +103,9 @@ def test_the_controller_follows_the_operators_bends_and_drops_a_wrong_arm():
                 reference("--bends-deg", "5", "120")           # one segment: not this arm
                 assert wait_until(lambda: watch.get("chain_lqg").counters.get(
                     "reference_segments_mismatch", 0) > 0, 5.0)
+                reference("--bends-deg", "5", "120", "95", "240", "5", "0")  # beyond 90 deg
+                assert wait_until(lambda: watch.get("chain_lqg").counters.get(
+                    "reference_out_of_range", 0) > 0, 5.0)
                 assert all(not r.all() for r in commands)
                 reference("--bends-deg", "5", "120", "5", "240", "5", "0")
                 assert all(r.all() for r in commands)

@@ -6,8 +6,9 @@ and a ``chain/reference`` has come). A tip reference (mode ``tip``): least-press
 kinematics of the tip, then as for bends; a bends reference (mode ``bends``: every segment's
 (Dx, Dy) and rates, ``softfuse reference --bends-deg``): static and damping feedforward
 through the chambers' lag, gain-scheduled LQR, allocation per segment in [0, p_max]. A bends
-reference with another number of segments than the robot file's is dropped and counted
-(``reference_segments_mismatch``). Each step's set points go out as ``segment/{j}/valves/command``
+reference with another number of segments than the robot file's, or asking a segment for more
+than ``max_bend_deg``, is dropped and counted (``reference_segments_mismatch``,
+``reference_out_of_range``). Each step's set points go out as ``segment/{j}/valves/command``
 (PressureCommand, ``t_source_ns`` the newest sample behind the estimate). Until then, and
 while the estimate or the reference is older than ``stale_s``, it sends nothing: each
 segment's valve service (``valves`` with ``segment = j``; ``valves.j`` on one host, as
@@ -18,6 +19,7 @@ armed again by the next.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 
@@ -45,11 +47,15 @@ class ChainLqgParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
 
     robot_file: str = "arm3"  # a robot file's path, or a name from robots/ (arm2, arm3)
     stale_s: float = 0.5  # an estimate or reference older than this stops the commands [s]
+    #: a bends reference asking a segment for more than this is dropped and counted [deg]
+    max_bend_deg: float = 90.0
     controller: ChainControlSettings = ChainControlSettings()
 
     def __post_init__(self) -> None:
         if not self.stale_s > 0.0:
             raise ValueError(f"stale_s must be > 0, got {self.stale_s!r}")
+        if not 0.0 < self.max_bend_deg <= 180.0:
+            raise ValueError(f"max_bend_deg must be in (0, 180], got {self.max_bend_deg!r}")
 
 
 class ChainLqgService(Service):
@@ -81,6 +87,11 @@ class ChainLqgService(Service):
                     self.node.stats.count("reference_segments_mismatch")
                     log.warning("chain/reference names %d segments, the arm has %d: dropped",
                                 len(m.segments), self.n)
+                    return
+                if m.mode == ChainReferenceMode.BENDS and max(
+                        math.hypot(r.bend_x_rad, r.bend_y_rad) for r in m.segments) > (
+                        math.radians(self.params.max_bend_deg)):
+                    self.node.stats.count("reference_out_of_range")
                     return
                 self.reference = m
             elif isinstance(m, ChainEstimate) and len(m.segments) == self.n:
