@@ -54,6 +54,53 @@ def test_a_round_is_offered_once_complete_and_in_stamp_order():
     assert rounds.late == 1 and len(offered) == 2
 
 
+def test_the_rounds_of_two_hosts_go_out_merged_in_stamp_order():
+    """Devices on two hosts (rows 0-1 and 2-3), each stamping its rounds on its own clock 3 ms
+    apart, their messages arriving out of stamp order across the hosts: each round is offered
+    complete, in stamp order, none late and none partial; while a host is silent for less
+    than ``wait_s`` the other's rounds wait for it, then go out at once; a round missing a row
+    of its host is partial."""
+    offered = []
+    rounds = RoundAssembler(4, 1, lambda t, rows: offered.append((t, rows.copy())), 0.1,
+                            groups=[[0, 1], [2, 3]])
+    ms = 1_000_000
+    for k in range(1, 6):                     # host B 3 ms behind host A, heard later
+        a, b = 10 * k * ms, 10 * k * ms - 3 * ms
+        for row in (0, 1):
+            rounds.add(a, row, (float(k),))
+        for row in (2, 3):
+            rounds.add(b, row, (-float(k),))
+    stamps = [t for t, _ in offered]
+    assert stamps == sorted(stamps) and rounds.late == 0 and rounds.partial == 0
+    assert len(offered) == 9                  # host A's newest waits for host B's next
+    for _, rows in offered:
+        have = np.isfinite(rows[:, 0])
+        assert have.tolist() in ([True, True, False, False], [False, False, True, True])
+    for k in range(6, 10):                    # host B silent for less than wait_s:
+        for row in (0, 1):                    # A's rounds wait for it
+            rounds.add(10 * k * ms, row, (float(k),))
+    assert [t for t, _ in offered][-1] == pytest.approx(0.047)
+    for row in (0, 1):                        # B silent longer: A's rounds go out at once
+        rounds.add(200 * ms, row, (9.0,))
+    assert [t for t, _ in offered][-6:] == pytest.approx([0.05, 0.06, 0.07, 0.08, 0.09, 0.2])
+    rounds.add(210 * ms, 0, (1.0,))           # host A's round without its row 1
+    rounds.add(320 * ms, 0, (1.0,))
+    assert rounds.partial == 1 and rounds.late == 0
+
+
+def test_host_groups_must_hold_every_device_once():
+    from schemas.config_files import ConfigError
+    from services.fusion.chain_service import partition
+
+    devices = ["base", "end1", "end2", "end3"]
+    assert partition([["base", "end1"], ["end2", "end3"]], devices, "imu_groups", "t") == [
+        [0, 1], [2, 3]]
+    for bad in ([["base", "end1"], ["end2"]], [["base", "end1", "end2"], ["end2", "end3"]],
+                [["base", "end9"], ["end1", "end2", "end3"]]):
+        with pytest.raises(ConfigError, match="imu_groups"):
+            partition(bad, devices, "imu_groups", "t")
+
+
 def test_imu_devices_of_an_arm():
     assert imu_rows(3) == {"base": 0, "end1": 1, "end2": 2, "end3": 3}
     assert imu_rows(1) == {"base": 0, "end1": 1, "tip": 1}

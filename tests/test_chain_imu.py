@@ -13,7 +13,7 @@ from drivers.bno055 import Bno055, configure_all
 from drivers.tca9548a import Tca9548a
 from schemas import SegmentTruth, SimChainTruth
 from schemas.config_files import ConfigError
-from services.imu.chain_service import default_placement, placement
+from services.imu.chain_service import chain_devices, default_placement, placement
 from sim.chain_scenario import chain_scenario_named
 from sim.chain_sensors import ChainTrueState
 from sim.rigs.chain_imu import ChainImuRig, ChainTruthFollower
@@ -31,6 +31,22 @@ def test_the_imus_sit_two_per_channel_unless_placed_otherwise():
         placement(4, [0, 0, 1], [], "test")
     with pytest.raises(ConfigError, match="two IMUs at one channel and address"):
         placement(2, [0, 0], [0x28, 0x28], "test")
+
+
+def test_a_hosts_share_of_the_imus_sits_where_it_sits_in_the_one_switch_layout():
+    """chain_imu ``devices`` (one Pi's IMUs of an arm wired to several): their default
+    places are theirs among all N + 1; an unknown device or one twice is named."""
+    assert chain_devices(3, [], "test") == ["base", "end1", "end2", "end3"]
+    assert chain_devices(3, ["end2", "end3"], "test") == ["end2", "end3"]
+    assert placement(2, [], [], "test", subset_of=(4, [2, 3])) == [(1, 0x28), (1, 0x29)]
+    assert placement(2, [0, 0], [0x28, 0x29], "test", subset_of=(4, [2, 3])) == [
+        (0, 0x28), (0, 0x29)]
+    with pytest.raises(ConfigError, match="devices"):
+        chain_devices(3, ["end4"], "test")
+    with pytest.raises(ConfigError, match="each device once"):
+        chain_devices(3, ["end1", "end1"], "test")
+    with pytest.raises(ConfigError, match=r"expected one per IMU \(2: its devices\)"):
+        placement(2, [0], [], "test", subset_of=(4, [2, 3]))
 
 
 def test_the_drivers_read_through_the_switch_what_the_arms_imu_model_gives():

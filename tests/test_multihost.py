@@ -12,6 +12,7 @@ made."""
 from __future__ import annotations
 
 import datetime
+import math
 import os
 import re
 import signal
@@ -22,13 +23,24 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
 from conftest import soak_trials, wait_until
 from orchestration.acl import write_acl, write_certificates
 from orchestration.supervisor import wait_for_tcp
-from schemas import SchemaError, SimTruth, StateEstimate, ValveState, ValveStatus, decode, keys
+from schemas import (
+    Health,
+    SchemaError,
+    SimChainTruth,
+    SimTruth,
+    StateEstimate,
+    ValveState,
+    ValveStatus,
+    decode,
+    keys,
+)
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
 
@@ -324,20 +336,25 @@ def _tails(logs: dict[str, Path]) -> str:
 
 def _arm_hosts_file(lab: Lab, path: Path) -> str:
     """An arm of three segments across the four namespaces: pi-high runs the router, the
-    simulated arm (arm3_circle, closed loop), its IMUs, its fusion and its controller; each
-    segment's valves have a host of their own (pi-low: segment 1, mocap: 2, laptop: 3).
-    Returns the router's endpoint."""
+    simulated arm (arm3_circle, closed loop), the IMUs of the base and segment 1, its fusion
+    and its controller; pi-low reads the IMUs of segments 2 and 3 (``chain_imu.2``: its own
+    switch, its own clock; the fusion takes the two hosts' rounds as groups); each segment's
+    valves have a host of their own (pi-low: segment 1, mocap: 2, laptop: 3). Returns the
+    router's endpoint."""
     router = f"tcp/{lab.addr('pi-high')}:7447"
     client = f'mode = "client", connect = ["{router}"]'
     emulation = 'arm_scenario = "arm3_circle"'
     controller = "control_rate_hz = 100.0, p_max_psi = 35.0"  # the scenario's
+    groups = '[["base", "end1"], ["end2", "end3"]]'   # the hosts' IMUs
+    imus_of = {"pi-low": '\nparams."chain_imu.2" = { robot_file = "arm3", devices = '
+                         '["end2", "end3"] }'}
     valve_hosts = "".join(f"""
 [hosts.{host}]
-services = ["valves"]
+services = ["valves"{', "chain_imu.2"' if host in imus_of else ''}]
 zenoh = {{ {client} }}
 emulated = true
 emulation = {{ {emulation} }}
-params.valves = {{ segment = {j} }}
+params.valves = {{ segment = {j} }}{imus_of.get(host, '')}
 """ for j, host in enumerate(ARM_VALVE_HOSTS, 1))
     path.write_text(f"""
 robot = "{ROBOT}arm"
@@ -349,14 +366,29 @@ zenoh = {{ {client} }}
 emulated = true
 emulation = {{ {emulation} }}
 params.chain_world = {{ scenario = "arm3_circle", imu_source = "service", publish_applied = false }}
-params.chain_imu = {{ robot_file = "arm3" }}
-params.chain_fusion = {{ robot_file = "arm3", estimate_rate_hz = 100.0 }}
+params.chain_imu = {{ robot_file = "arm3", devices = ["base", "end1"] }}
+params.chain_fusion = {{ robot_file = "arm3", estimate_rate_hz = 100.0, imu_groups = {groups} }}
 params.chain_lqg = {{ robot_file = "arm3", controller = {{ {controller} }} }}
 {valve_hosts}""")
     return router
 
 
 ARM_VALVE_HOSTS = ("pi-low", "mocap", "laptop")
+
+
+def _bend_errors_deg(estimate: dict[int, list[float]], truth: dict[int, list[float]]
+                     ) -> np.ndarray:
+    """(K, N) [deg]: each estimate's bends minus the truth's linearly interpolated at its
+    t_ns (both on the simulated host's clock), for the estimates within the truth's span."""
+    t_true = np.array(sorted(truth), dtype=float)
+    q_true = np.array([truth[t] for t in sorted(truth)])
+    t_est = np.array([t for t in sorted(estimate) if t_true[0] <= t <= t_true[-1]], dtype=float)
+    if t_est.size == 0:
+        return np.zeros((0, q_true.shape[1]))
+    q_est = np.array([estimate[int(t)] for t in t_est])
+    interpolated = np.stack([np.interp(t_est, t_true, q_true[:, j])
+                             for j in range(q_true.shape[1])], axis=1)
+    return np.degrees(q_est - interpolated)
 
 
 @pytest.mark.soak
@@ -372,6 +404,7 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
     procs: dict[str, subprocess.Popen] = {}
     logs: dict[str, Path] = {}
     statuses: dict[int, list[ValveStatus]] = {1: [], 2: [], 3: []}
+    health: dict[str, Health] = {}
     lock = threading.Lock()
 
     def on_status(sample: zenoh.Sample) -> None:
@@ -379,6 +412,19 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
         j = keys.segment_of(keys.relative_key(str(sample.key_expr)))
         with lock:
             statuses[j].append(m)
+
+    def on_health(sample: zenoh.Sample) -> None:
+        m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            health[m.service] = m
+
+    bends: dict[str, dict[int, list[float]]] = {"estimate": {}, "truth": {}}
+
+    def on_bends(sample: zenoh.Sample) -> None:
+        m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        kind = "truth" if isinstance(m, SimChainTruth) else "estimate"
+        with lock:
+            bends[kind][m.t_ns] = [math.hypot(g.bend_x_rad, g.bend_y_rad) for g in m.segments]
 
     def driving(j: int, after_ns: int = 0) -> bool:
         """A status of segment j's valves armed and driving, published at or after after_ns."""
@@ -399,8 +445,25 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
                           threading.Event()) as session:
             sub = session.declare_subscriber(
                 keys.full_key(robot, "segment/*/valves/status"), on_status)
-            # the loop across the hosts: every segment's valves armed by chain_lqg
+            health_sub = session.declare_subscriber(keys.full_key(robot, "health/*"),
+                                                    on_health)
+            bend_subs = [session.declare_subscriber(keys.full_key(robot, key), on_bends)
+                         for key in (keys.CHAIN_ESTIMATE, keys.SIM_CHAIN_TRUTH)]
+            # the loop across the hosts: every segment's valves armed by chain_lqg, on the
+            # estimates of IMUs read on two hosts
             assert wait_until(lambda: all(driving(j) for j in (1, 2, 3)), 60.0), _tails(logs)
+            with lock:
+                imus_low, fusion = health.get("chain_imu.2"), health.get("chain_fusion")
+            assert imus_low is not None and imus_low.host == "pi-low", health.keys()
+            assert {"imu/end2/raw", "imu/end3/raw"} <= {
+                keys.relative_key(k) for k, n in imus_low.published.items() if n > 0}, imus_low
+            assert fusion is not None and fusion.counters.get("partial.imu", 0) > 0, fusion
+            time.sleep(3.0)   # the loop running, before any cut
+            with lock:
+                estimate, truth = dict(bends["estimate"]), dict(bends["truth"])
+            errors = _bend_errors_deg(estimate, truth)
+            bend_rmse_deg = np.sqrt(np.mean(errors ** 2, axis=0))
+            assert errors.shape[0] >= 100 and bend_rmse_deg.max() <= 0.5, bend_rmse_deg
             vents_ms, resumed_s = {}, {}
             for j, host in enumerate(ARM_VALVE_HOSTS, 1):
                 cut = time.time()
@@ -426,9 +489,20 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
                 assert armed is not None, _tails(logs)
                 resumed_s[j] = max(0.0, armed - restored)
                 time.sleep(0.5)
+            with lock:
+                fusion = health["chain_fusion"]
             sub.undeclare()
+            health_sub.undeclare()
+            for bend_sub in bend_subs:
+                bend_sub.undeclare()
     finally:
         hung = _stop_hosts(procs, logs)
+    # the two hosts' rounds merged in stamp order: hardly any came after its turn (a cut of
+    # pi-low's link leaves its rounds out while it lasts)
+    assert fusion.counters.get("late.imu", 0) <= 0.01 * fusion.counters["partial.imu"], fusion
+    print(f"\nfusion of two hosts' IMUs: {fusion.counters.get('partial.imu')} host rounds, "
+          f"{fusion.counters.get('late.imu', 0)} late; bend RMSE over 3 s before the cuts "
+          f"{np.round(bend_rmse_deg, 3).tolist()} deg")
     print(f"\narm of 3 segments, a valve host each: vented after a cut of its link "
           f"{ {j: round(v, 1) for j, v in vents_ms.items()} } ms; driven again after "
           f"{ {j: round(r, 2) for j, r in resumed_s.items()} } s")

@@ -10,7 +10,10 @@ arm's keys (README, "Message contract"):
   missing a device when a newer round is complete, or ``round_wait_s`` after its first
   message, is offered with that device's rows not finite (the estimator leaves them out and
   counts the round in ``partial``); a message of a round already offered is dropped and counted
-  (``late``).
+  (``late``). IMUs wired to several Pis (``imu_groups``: each host's devices) come in rounds of
+  each host's devices on its own clock: each group's rounds are complete on their own, and go
+  out merged in stamp order (``RoundAssembler``); the estimator fuses each row at its stamp
+  (its other rows left out: counted in its ``partial``).
 * ``segment/{j}/wire`` (SegmentWires), j = 1..N, grouped by ``t_ns`` the same way, (N, 3).
 * ``segment/{j}/valves/applied`` (PressureCommand: the set points the valve service of segment
   j wrote to its DAC), or ``segment/{j}/valves/measured`` (PressureMeasured) when the
@@ -46,6 +49,7 @@ from schemas import (
     SegmentWires,
     keys,
 )
+from schemas.config_files import ConfigError
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
 from services.runtime import Service, run_service
 from services.runtime.robot_file import load_robot
@@ -60,6 +64,11 @@ class ChainFusionParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True
     robot_file: str = "arm3"  # a robot file's path, or a name from robots/ (arm2, arm3)
     estimate_rate_hz: float = 50.0  # ChainEstimate messages per second
     round_wait_s: float = 0.1  # how long a reading round waits for its missing devices [s]
+    #: the IMU devices read together, one list per host (each segment's sensors on its own
+    #: Pi: [["base", "end1"], ["end2", "end3"]]); []: one host reads them all
+    imu_groups: list[list[str]] = []
+    #: the segments whose wires one host reads together ([[1], [2, 3]]); []: one host
+    wire_groups: list[list[int]] = []
     estimator: ChainFusionSettings = ChainFusionSettings()
 
     def __post_init__(self) -> None:
@@ -83,10 +92,18 @@ class RoundAssembler:
         increasing stamp order.
     wait_s : float
         A round older than the newest one's stamp by this much is offered as it is.
+    groups : list of list of int, optional
+        The rows that are read together (one host's devices, stamped on its clock), a
+        partition of the rows; by default one group of every row. A round holds one group's
+        rows and is complete once it has them all; it is offered once every group that is
+        alive (a complete round within ``wait_s`` of the newest stamp) has a complete round
+        at least as new, so that the hosts' rounds go out merged in stamp order; a round
+        missing a row of its group is offered ``wait_s`` after the newest stamp, counted in
+        ``partial``.
     """
 
     def __init__(self, n_rows: int, width: int, offer: Callable[[float, np.ndarray], None],
-                 wait_s: float) -> None:
+                 wait_s: float, groups: list[list[int]] | None = None) -> None:
         self.n_rows = n_rows
         self.width = width
         self.offer = offer
@@ -95,6 +112,10 @@ class RoundAssembler:
         self.last_offered_ns = -1
         self.late = 0
         self.partial = 0
+        self.groups = [list(g) for g in groups] if groups else [list(range(n_rows))]
+        self._group_of = {row: g for g, rows in enumerate(self.groups) for row in rows}
+        self._complete_ns = [-1] * len(self.groups)  # each group's newest complete round
+        self._newest_ns = -1
 
     def add(self, t_ns: int, row: int, values: tuple[float, ...] | np.ndarray) -> None:
         """Row ``row`` of the round stamped ``t_ns``."""
@@ -105,19 +126,43 @@ class RoundAssembler:
         if rows is None:
             rows = self.pending[t_ns] = np.full((self.n_rows, self.width), np.nan)
         rows[row] = values
-        if np.isfinite(rows).all():
-            self._flush_until(t_ns)
-        else:
-            self._flush_until(t_ns - self.wait_ns - 1)
+        if len(self.groups) == 1:
+            if np.isfinite(rows).all():
+                self._flush_until(t_ns)
+            else:
+                self._flush_until(t_ns - self.wait_ns - 1)
+            return
+        g = self._group_of[row]
+        if np.isfinite(rows[self.groups[g]]).all():
+            self._complete_ns[g] = max(self._complete_ns[g], t_ns)
+        self._newest_ns = max(self._newest_ns, t_ns)
+        alive = [c for c in self._complete_ns if c >= self._newest_ns - self.wait_ns]
+        mark = min(alive) if alive else -1
+        self._flush_until(max(mark, self._newest_ns - self.wait_ns - 1))
+
+    def _incomplete(self, rows: np.ndarray) -> bool:
+        """Whether a round lacks a row of a group it has rows of."""
+        have = np.isfinite(rows).all(axis=1)
+        return any(have[g].any() and not have[g].all() for g in self.groups)
 
     def _flush_until(self, t_ns: int) -> None:
         """Offer every pending round stamped up to ``t_ns``, oldest first."""
         for stamp in sorted(s for s in self.pending if s <= t_ns):
             rows = self.pending.pop(stamp)
-            if not np.isfinite(rows).all():
+            if self._incomplete(rows):
                 self.partial += 1
             self.last_offered_ns = stamp
             self.offer(stamp * NS, rows)
+
+
+def partition(names: list[list], every: list, field: str, source: str) -> list[list[int]]:
+    """``names`` (lists of devices or segments read together, one list per host) as rows of
+    ``every``'s: a ConfigError naming ``field`` unless each of ``every`` is in exactly one."""
+    flat = [x for group in names for x in group]
+    if sorted(map(str, flat)) != sorted(map(str, every)) or len(flat) != len(set(flat)):
+        raise ConfigError(source, field, f"expected groups that hold each of {every} exactly "
+                          f"once (one group per host), got {names}")
+    return [[every.index(x) for x in group] for group in names]
 
 
 def imu_rows(n_segments: int) -> dict[str, int]:
@@ -164,8 +209,13 @@ class ChainFusionService(Service):
         self.rows = imu_rows(n)
         self.unknown = 0
         self.newest_ns = 0
-        self.imus = RoundAssembler(n + 1, 6, self._offer_imu, params.round_wait_s)
-        self.wires = RoundAssembler(n, 3, self._offer_wire, params.round_wait_s)
+        devices = ["base", *(f"end{j}" for j in range(1, n + 1))]
+        imu_groups = (partition(params.imu_groups, devices, "imu_groups", self.NAME)
+                      if params.imu_groups else None)
+        wire_groups = (partition(params.wire_groups, list(range(1, n + 1)), "wire_groups",
+                                 self.NAME) if params.wire_groups else None)
+        self.imus = RoundAssembler(n + 1, 6, self._offer_imu, params.round_wait_s, imu_groups)
+        self.wires = RoundAssembler(n, 3, self._offer_wire, params.round_wait_s, wire_groups)
         self.pressures = np.zeros((n, 3))
         self.pressure_t_s = -math.inf
         self.publish = node.publisher(keys.CHAIN_ESTIMATE, ChainEstimate)

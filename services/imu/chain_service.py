@@ -9,6 +9,12 @@ acquisition time (the chain fusion groups them by it): devices ``base``, ``end1`
 ``endN``. A chip that fails a read is left out of that round (counted in Health as
 ``read_errors``) and the others published; a frame the driver finds implausible likewise
 (``rejected``).
+
+An arm whose IMUs are wired to more than one Pi (each segment's sensors on its own host) runs
+one chain_imu per Pi, each reading the devices of its own switch (``devices``: e.g. ``["end2",
+"end3"]``; ``channels`` and ``addresses`` then list theirs, in that order, and default to
+their places in the one-switch layout) and stamping its rounds on its own clock; the chain
+fusion takes the hosts' rounds as groups (services.fusion.chain_service, ``imu_groups``).
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ class ChainImuParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     channels: list[int] = []  # IMU i's switch channel (base first); []: i // 2
     addresses: list[int] = []  # IMU i's address, 0x28 or 0x29; []: 0x28, 0x29, 0x28, ...
     rate_hz: float = 100.0
+    #: the devices this process reads (base, end1 ... endN), its own Pi's; []: all of them
+    devices: list[str] = []
 
     def __post_init__(self) -> None:
         if not 0x70 <= self.mux_address <= 0x77:
@@ -59,18 +67,41 @@ def default_placement(n_imus: int) -> list[tuple[int, int]]:
     return [(i // 2, BNO055_ADDRESSES[i % 2]) for i in range(n_imus)]
 
 
-def placement(n_imus: int, channels: list[int], addresses: list[int], source: str
-              ) -> list[tuple[int, int]]:
+def arm_device_index(device: str) -> int:
+    """An arm's IMU ``device``'s row: base 0, ``endJ`` J."""
+    return 0 if device == "base" else int(device[3:])
+
+
+def chain_devices(n_segments: int, devices: list[str], source: str) -> list[str]:
+    """The IMU devices a chain_imu reads: ``devices`` (a ConfigError naming ``devices`` for
+    one the arm has not, or one twice), or every one of the arm's, base first."""
+    every = ["base", *(f"end{j}" for j in range(1, n_segments + 1))]
+    if not devices:
+        return every
+    unknown = [d for d in devices if d not in every]
+    if unknown:
+        raise ConfigError(source, "devices", f"expected some of {every} (an arm of "
+                          f"{n_segments} segments), got {unknown}")
+    if len(set(devices)) != len(devices):
+        raise ConfigError(source, "devices", f"expected each device once, got {devices}")
+    return list(devices)
+
+
+def placement(n_imus: int, channels: list[int], addresses: list[int], source: str,
+              subset_of: tuple[int, list[int]] | None = None) -> list[tuple[int, int]]:
     """(channel, address) of each IMU, base first (``default_placement`` where a list is
     empty); a ConfigError for lists of another length or two IMUs at one channel and
-    address."""
-    default = default_placement(n_imus)
+    address. ``subset_of`` (all, rows): the IMUs are those rows of an arm's ``all``, and the
+    default is their places among all of them."""
+    default = (default_placement(n_imus) if subset_of is None else
+               [default_placement(subset_of[0])[i] for i in subset_of[1]])
     channels = channels or [c for c, _ in default]
     addresses = addresses or [a for _, a in default]
+    which = "the base and every segment's end" if subset_of is None else "its devices"
     for name, values in (("channels", channels), ("addresses", addresses)):
         if len(values) != n_imus:
-            raise ConfigError(source, name, f"expected one per IMU ({n_imus}: the base and "
-                              f"every segment's end), got {len(values)}")
+            raise ConfigError(source, name, f"expected one per IMU ({n_imus}: {which}), got "
+                              f"{len(values)}")
     places = list(zip(channels, addresses, strict=True))
     if len(set(places)) != len(places):
         raise ConfigError(source, "channels", f"two IMUs at one channel and address: "
@@ -88,9 +119,10 @@ class ChainImuService(Service):
     def __init__(self, node, params: ChainImuParams) -> None:  # noqa: ANN001
         super().__init__(node, params)
         n = load_robot(params.robot_file).chain.n_segments
-        places = placement(n + 1, params.channels, params.addresses, "chain_imu")
+        self.devices = chain_devices(n, params.devices, "chain_imu")
+        places = placement(len(self.devices), params.channels, params.addresses, "chain_imu",
+                           subset_of=(n + 1, [arm_device_index(d) for d in self.devices]))
         self.mux = Tca9548a(node.devices.i2c(params.bus), params.bus, params.mux_address)
-        self.devices = ["base", *(f"end{j}" for j in range(1, n + 1))]
         self.imus = [Bno055(self.mux.channel_bus(channel), self.mux.channel_name(channel),
                             address) for channel, address in places]
         self.raw = [node.publisher(keys.imu_raw(d), ImuRaw) for d in self.devices]
