@@ -176,7 +176,8 @@ class EmulatedDevices(Devices):
 
             p = self.params
             self._wire_rig = ChainWireRig(self.arm, self._chain_truth_follower(), p.stroke_m,
-                                          p.inputs, self.settings.scenarios_file or None)
+                                          p.inputs, self.settings.scenarios_file or None,
+                                          segments=p.segments)
             return self._wire_rig.adc  # spidev-like itself: xfer2, and its lines
         if self.service == "valves":
             return self._valves().spi

@@ -19,7 +19,7 @@ from schemas import SegmentTruth, SegmentWires, SimChainTruth, encode, keys
 from schemas.config_files import ConfigError
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
-from services.wire.chain_service import wire_inputs
+from services.wire.chain_service import wire_inputs, wire_segments
 from services.wire.scan_timing import check_scan_fits
 from sim.chain_scenario import chain_scenario_named
 from sim.chain_sensors import ChainTrueState, ChainWireModel, chain_stream_rng
@@ -78,6 +78,35 @@ def test_a_scan_of_nine_inputs_reads_the_rigs_lengths_within_one_code(inputs):
     # the wires do differ (each input its own wire): a swap would not pass
     assert np.ptp(expected) > 5e-3
     assert all(c > 0 for c in codes)
+
+
+def test_an_adc_of_some_segments_reads_their_wires_on_its_first_inputs():
+    """A chain_wire of segments 2 and 3 (their wires on another ADC than segment 1's): its
+    emulated chip carries their six wires on AIN0..AIN5, and the driver's scan reads
+    segments 2's and 3's lengths of the evaluation's own model."""
+    scenario = chain_scenario_named("arm3_open")
+    epoch = time.time() - 10.0
+    follower = ChainTruthFollower(epoch)
+    read_at = epoch + 5.0123
+    rig = ChainWireRig(scenario, follower, STROKE_M, clock=lambda: read_at, segments=[2, 3])
+    q = np.random.default_rng(17).normal(0.0, 0.3, 6)
+    follower.on_truth("", _truth(int(read_at * 1e9), q))
+    adc = Ads1263(rig.adc, "emulated")
+    adc.configure(data_rate_sps=4800.0)
+    codes = adc.scan([(a, AINCOM) for a in range(6)])
+    lengths = np.array([adc.ratio(c) * STROKE_M for c in codes]).reshape(2, 3)
+    np.testing.assert_allclose(lengths, _expected(scenario, q, 5.0123)[1:], rtol=0.0,
+                               atol=LSB_M)
+
+
+def test_the_segments_an_adc_reads_are_named_when_wrong():
+    assert wire_segments(3, [], "t") == [1, 2, 3]
+    assert wire_segments(4, [3, 4], "t") == [3, 4]
+    for bad in ([0], [4], [2, 2]):
+        with pytest.raises(ConfigError, match="chain_wire: segments: expected distinct"):
+            wire_segments(3, bad, "chain_wire")
+    with pytest.raises(ConfigError, match="chain_wire: segments: 4 segments have 12 wires"):
+        wire_inputs(4, [], "chain_wire", subset=True)
 
 
 def test_a_dropped_wire_sample_fails_the_scan():

@@ -9,9 +9,11 @@ i - 1 unless ``inputs`` says otherwise (``wire_inputs``).
 
 One ADC, at most three segments: the ADS1263 has ten analog inputs, AIN0..AIN9, plus AINCOM
 (SBAS661C's input multiplexer: INPMUX 06h, MUXP 7:4 and MUXN 3:0, codes 0h-9h AIN0-AIN9, Ah
-AINCOM), so 3 N wires fit for N <= 3. An arm of four
-segments (12 wires) needs a second ADC, which this service does not drive: it is refused with
-a configuration error naming ``robot_file``.
+AINCOM), so 3 N wires fit for N <= 3. An arm of four segments (12 wires), or one whose
+segments' wires go to several Pis, runs a chain_wire per ADC, each reading its ``segments``
+(their wires on its AIN 0.. in order unless ``inputs`` says otherwise; the chain fusion's
+``wire_groups`` says which come together); four segments on one ADC are refused with a
+configuration error naming ``robot_file``.
 
 Each scan (``rate_hz``) reads every wire through the driver exactly as the planar wire service
 (services.wire.service) reads its two: ``Ads1263.scan`` over the (AIN, AINCOM) pairs, one mux
@@ -66,6 +68,9 @@ class ChainWireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     #: the AIN (0..9) of each wire's wiper, segment 1's three first (wire i of segment j at
     #: index 3 (j - 1) + i - 1); []: wire i of segment j on AIN 3 (j - 1) + i - 1
     inputs: list[int] = []
+    #: the segments whose wires this process reads, its own ADC's (an arm whose wires are on
+    #: several ADCs or Pis: one chain_wire each; four segments need two); []: every segment
+    segments: list[int] = []
     stroke_m: float = 0.5  # wire length at full scale (code 2^31) [m]
     data_rate_sps: float = 4800.0  # 3 N mux restarts per scan must fit in 1 / rate_hz
     #: the ADC's CS, RESET and DRDY lines (default: the Waveshare HAT's; gpio_chip "" = none)
@@ -81,14 +86,27 @@ class ChainWireParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
                              f"got {self.data_rate_sps!r}")
 
 
-def wire_inputs(n_segments: int, inputs: list[int], source: str) -> list[int]:
+def wire_segments(n_segments: int, segments: list[int], source: str) -> list[int]:
+    """The segments (1..N) whose wires a chain_wire reads: ``segments`` (a ConfigError naming
+    ``segments`` for one the arm has not, or one twice), or all of them."""
+    if not segments:
+        return list(range(1, n_segments + 1))
+    outside = [j for j in segments if not 1 <= j <= n_segments]
+    if outside or len(set(segments)) != len(segments):
+        raise ConfigError(source, "segments", f"expected distinct segments 1..{n_segments}, "
+                          f"got {segments}")
+    return list(segments)
+
+
+def wire_inputs(n_segments: int, inputs: list[int], source: str,
+                subset: bool = False) -> list[int]:
     """The AIN of every wire, segment 1's three first: ``inputs``, or wire i of segment j on
     AIN 3 (j - 1) + i - 1 when it is empty.
 
     Parameters
     ----------
     n_segments : int
-        N, the arm's segments: 3 N wires.
+        The segments read (all N of the arm, or ``segments``'): 3 of them wires.
     inputs : list of int
         The assignment given (``ChainWireParams.inputs``), (3 N,) or empty.
     source : str
@@ -101,15 +119,17 @@ def wire_inputs(n_segments: int, inputs: list[int], source: str) -> list[int]:
     Raises
     ------
     ConfigError
-        More wires than the ADC's ten inputs (``robot_file``: N > 3 needs a second ADC), or an
-        ``inputs`` of another length, out of 0..9 or with an input twice.
+        More wires than the ADC's ten inputs (``robot_file``, or ``segments`` when ``subset``:
+        four segments need two ADCs, each its chain_wire), or an ``inputs`` of another length,
+        out of 0..9 or with an input twice.
     """
     n_wires = WIRES_PER_SEGMENT * n_segments
     if n_wires > N_INPUTS:
-        raise ConfigError(source, "robot_file", f"{n_segments} segments have {n_wires} wires "
-                          f"but one ADS1263 has {N_INPUTS} inputs (AIN0..AIN9): at most "
-                          f"{N_INPUTS // WIRES_PER_SEGMENT} segments per ADC (a second ADC "
-                          "is not supported)")
+        raise ConfigError(source, "segments" if subset else "robot_file",
+                          f"{n_segments} segments have {n_wires} wires but one ADS1263 has "
+                          f"{N_INPUTS} inputs (AIN0..AIN9): at most "
+                          f"{N_INPUTS // WIRES_PER_SEGMENT} segments per ADC (another "
+                          "chain_wire reads the others' on its own: ``segments``)")
     if not inputs:
         return list(range(n_wires))
     if len(inputs) != n_wires:
@@ -136,13 +156,15 @@ class ChainWireService(Service):
     def __init__(self, node, params: ChainWireParams) -> None:  # noqa: ANN001
         super().__init__(node, params)
         self.n = load_robot(params.robot_file).chain.n_segments
-        self.inputs = wire_inputs(self.n, params.inputs, self.NAME)
+        self.segments = wire_segments(self.n, params.segments, self.NAME)
+        self.inputs = wire_inputs(len(self.segments), params.inputs, self.NAME,
+                                  subset=bool(params.segments))
         check_scan_fits(len(self.inputs), params.rate_hz, params.data_rate_sps, self.NAME)
         devices = node.devices
         self.adc = Ads1263.wired(devices.spi(params.bus), params.bus, params.adc_lines,
                                  devices.gpio_output, devices.gpio_input)
         self.wires = [node.publisher(keys.segment_wire(j), SegmentWires)
-                      for j in range(1, self.n + 1)]
+                      for j in self.segments]
 
     def run(self) -> None:
         p = self.params
@@ -157,9 +179,9 @@ class ChainWireService(Service):
                 self.node.stats.count("read_errors")
                 self.node.stats.record_error(str(exc))
                 continue
-            for j, pub in enumerate(self.wires):
-                row = codes[WIRES_PER_SEGMENT * j:WIRES_PER_SEGMENT * (j + 1)]
-                pub.put(SegmentWires(t_ns=t_ns, segment=j + 1,
+            for i, (j, pub) in enumerate(zip(self.segments, self.wires, strict=True)):
+                row = codes[WIRES_PER_SEGMENT * i:WIRES_PER_SEGMENT * (i + 1)]
+                pub.put(SegmentWires(t_ns=t_ns, segment=j,
                                      lengths_m=tuple(self.adc.ratio(c) * p.stroke_m for c in row),
                                      raw_codes=tuple(row)))
 

@@ -29,7 +29,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.wire.chain_service import wire_inputs
+from services.wire.chain_service import wire_inputs, wire_segments
 from sim.chain_scenario import ChainScenario
 from sim.chain_sensors import ChainWireModel, chain_stream_rng
 from sim.devices.ads1263 import Ads1263Emulator
@@ -51,6 +51,8 @@ class ChainWireRig:
     inputs : list of int, optional
         The AIN of each wire, segment 1's three first (the service's ``inputs``; empty: its
         default).
+    segments : list of int, optional
+        The segments whose wires this ADC carries (the service's ``segments``; empty: all).
     source : str, optional
         The scenario file (for a robot given by a relative path).
     vref_v : float
@@ -66,11 +68,15 @@ class ChainWireRig:
 
     def __init__(self, scenario: ChainScenario, truth: ChainTruthFollower, stroke_m: float,
                  inputs: list[int] | None = None, source: str | None = None,
-                 vref_v: float = 5.0, clock: Callable[[], float] = time.time) -> None:
+                 vref_v: float = 5.0, clock: Callable[[], float] = time.time,
+                 segments: list[int] | None = None) -> None:
         if not scenario.wires:
             raise ValueError(f"arm scenario {scenario.name!r} has no wires (wires = false)")
         chain = scenario.true_robot(source).chain
-        self.inputs = wire_inputs(chain.n_segments, list(inputs or []), "chain_wire")
+        #: the segments on this ADC (the service's ``segments``), their rows of the model's
+        self.segments = wire_segments(chain.n_segments, list(segments or []), "chain_wire")
+        self.inputs = wire_inputs(len(self.segments), list(inputs or []), "chain_wire",
+                                  subset=bool(segments))
         self.model = ChainWireModel(scenario.wire, scenario.timing, scenario.duration_s, chain,
                                     chain_stream_rng(scenario.seed, "wire"), scenario.faults)
         self.truth = truth
@@ -104,7 +110,7 @@ class ChainWireRig:
             # are out (sim.chain_faults' dropout) fails as a whole
             self._ok = reading is not None and bool(np.isfinite(reading.lengths_m).all())
             if self._ok:
-                for ain, length_m in zip(self.inputs, reading.lengths_m.reshape(-1),
-                                         strict=True):
+                mine = reading.lengths_m[[j - 1 for j in self.segments]].reshape(-1)
+                for ain, length_m in zip(self.inputs, mine, strict=True):
                     self.adc.inputs[ain] = length_m / self.stroke_m * self.vref_v
         return self._ok
