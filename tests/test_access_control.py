@@ -48,6 +48,33 @@ def _flags(mode: str, name: str, d) -> list[str]:  # noqa: ANN001
     return ["--tls", i["tls_ca"], i["tls_certificate"], i["tls_private_key"]]
 
 
+class _Statuses:
+    """Every ValveStatus of a subscription (``on_sample``), the newest by ``latest()``."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.seen: list[ValveStatus] = []
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        m = decode(str(sample.key_expr), sample.payload.to_bytes())
+        with self.lock:
+            self.seen.append(m)
+
+    def latest(self) -> ValveStatus | None:
+        with self.lock:
+            return self.seen[-1] if self.seen else None
+
+
+def _command_for(pub, seconds: float, psi: float) -> None:  # noqa: ANN001
+    """Put a valve command of ``psi`` on chamber 3 at 100 Hz for ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        t = time.time_ns()
+        pub.put(encode(PressureCommand(t_ns=t, pressure_pa=(0.0, 0.0, psi * PSI_TO_PA),
+                                       t_source_ns=t)))
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("mode", ["usrpwd", "tls"])
 def test_only_the_authorised_identities_reach_the_valves(mode, tmp_path):
     """Over user-password identities, and over mutual TLS with certificate common names."""
@@ -72,25 +99,8 @@ def test_only_the_authorised_identities_reach_the_valves(mode, tmp_path):
         return open_session(ZenohSettings(mode="client", connect=[endpoint],
                                           **_identity(mode, name, secrets_dir)))
 
-    statuses: list[ValveStatus] = []
-    lock = threading.Lock()
-
-    def on_status(sample: zenoh.Sample) -> None:
-        m = decode(str(sample.key_expr), sample.payload.to_bytes())
-        with lock:
-            statuses.append(m)
-
-    def latest() -> ValveStatus | None:
-        with lock:
-            return statuses[-1] if statuses else None
-
-    def command_for(pub, seconds: float, psi: float) -> None:  # noqa: ANN001
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            t = time.time_ns()
-            pub.put(encode(PressureCommand(t_ns=t, pressure_pa=(0.0, 0.0, psi * PSI_TO_PA),
-                                           t_source_ns=t)))
-            time.sleep(0.01)
+    statuses = _Statuses()
+    on_status, latest, command_for = statuses.on_sample, statuses.latest, _command_for
 
     try:
         assert wait_for_tcp(f"tcp/127.0.0.1:{port}", 10.0, threading.Event())
@@ -212,25 +222,8 @@ def test_only_chain_lqg_commands_an_arms_segment_and_only_operators_stop_it(tmp_
                     "--credentials", str(secrets_dir / "credentials.txt"),
                     "--access-control", str(secrets_dir / "access_control.json5"))
     procs = [router]
-    statuses: list[ValveStatus] = []
-    lock = threading.Lock()
-
-    def on_status(sample: zenoh.Sample) -> None:
-        m = decode(str(sample.key_expr), sample.payload.to_bytes())
-        with lock:
-            statuses.append(m)
-
-    def latest() -> ValveStatus | None:
-        with lock:
-            return statuses[-1] if statuses else None
-
-    def command_for(pub, seconds: float, psi: float) -> None:  # noqa: ANN001
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            t = time.time_ns()
-            pub.put(encode(PressureCommand(t_ns=t, pressure_pa=(0.0, 0.0, psi * PSI_TO_PA),
-                                           t_source_ns=t)))
-            time.sleep(0.01)
+    statuses = _Statuses()
+    on_status, latest, command_for = statuses.on_sample, statuses.latest, _command_for
 
     def session(name: str) -> zenoh.Session:
         return open_session(ZenohSettings(mode="client", connect=[endpoint],
