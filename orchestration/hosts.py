@@ -99,8 +99,9 @@ def host_spec(deployment: Deployment, host: str, source: str) -> HostSpec:
 def _check_valve_instances(spec: HostSpec, host: str, source: str) -> None:
     """Several valve services on one host (``valves.1``, ``valves.2``, ...) each drive one
     segment of an arm through chips of their own: each needs its own ``params`` table with a
-    segment 1..4 no other has, a DAC (``dac_bus``, ``dac_address``) no other writes and, on a
-    real bus, a monitor ADC (``adc_bus`` and its CS line) no other reads. Else a ConfigError
+    segment 1..4 no other has and, on real buses (an emulated one is each process's own), a
+    DAC (``dac_bus``, ``dac_address``) no other writes and a monitor ADC (``adc_bus`` and its
+    CS line) no other reads. Else a ConfigError
     naming the field: two of them on one MCP4728 would fight over its outputs, a watchdog vent
     of one undoing the other's commands a hundred times a second."""
     valves = [name for name in spec.services if keys.split_instance(name)[0] == "valves"]
@@ -116,9 +117,10 @@ def _check_valve_instances(spec: HostSpec, host: str, source: str) -> None:
                               f"host each drive one segment: expected 1..{MAX_SEGMENTS}, got "
                               f"{segment!r}")
         lines = params.get("adc_lines", {})
-        claims = [("segment", segment),
-                  ("dac", (params.get("dac_bus", "emulated"),
-                           params.get("dac_address", MCP4728_ADDRESS)))]
+        claims = [("segment", segment)]
+        if params.get("dac_bus", "emulated") != "emulated":   # an emulated bus is its own
+            claims.append(("dac", (params["dac_bus"],
+                                   params.get("dac_address", MCP4728_ADDRESS))))
         if params.get("adc_bus", "emulated") != "emulated":
             claims.append(("adc", (params["adc_bus"], lines.get("cs_pin", HAT_CS_PIN))))
         for claim in claims:

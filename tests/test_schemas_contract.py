@@ -289,10 +289,12 @@ def test_segment_valves_rejects_an_unknown_key():
 def test_keys_of_segments_outside_one_to_four_have_no_type(key):
     with pytest.raises(ValueError, match=r"segment/\{j\}/\.\.\. key with j in 1\.\.4"):
         keys.segment_of(key)
-    with pytest.raises(KeyError, match="segment must be one of 1, 2, 3, 4"):
+    says = "with wildcards" if "*" in key else "segment must be one of 1, 2, 3, 4"
+    with pytest.raises(KeyError, match=says):
         keys.message_type(key)
     err = _raises(encode(ARM_EXAMPLES[SegmentWires]), keys.full_key("trunk", key))
-    assert err.field == "<message>" and "no message type" in err.problem
+    assert err.field == "<message>" and ("with wildcards" if "*" in key
+                                         else "no message type") in err.problem
 
 
 def test_segment_of_rejects_a_bare_segment_key():

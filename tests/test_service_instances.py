@@ -266,7 +266,9 @@ def test_the_world_takes_the_valves_set_points_closed_loop_only():
 @pytest.mark.parametrize("params, field, says", [
     ("", 'params."valves.2".segment', "each drive one segment: expected 1..4, got 0"),
     ("segment = 1", 'params."valves.2".segment', "1 is valves.1's too"),
-    ("segment = 2", 'params."valves.2".dac_address', "('emulated', 96) is valves.1's too"),
+    ('segment = 2\ndac_bus = "/dev/i2c-1"\n[hosts.pi.params."valves.3"]\nsegment = 3\n'
+     'dac_bus = "/dev/i2c-1"', 'params."valves.3".dac_address',
+     "('/dev/i2c-1', 96) is valves.2's too"),
     ('segment = 2\ndac_address = 0x61\nadc_bus = "/dev/spidev0.0"\n'
      '[hosts.pi.params."valves.3"]\nsegment = 3\ndac_address = 0x62\n'
      'adc_bus = "/dev/spidev0.0"', 'params."valves.3".adc_lines',
@@ -275,8 +277,8 @@ def test_the_world_takes_the_valves_set_points_closed_loop_only():
 def test_valve_instances_on_one_host_each_need_their_own_segment_and_chips(tmp_path, params,
                                                                             field, says):
     """Two valve services on one MCP4728 would fight over its outputs (one's watchdog vent
-    undoing the other's commands): several on one host each name a segment, a DAC and (on a
-    real SPI bus) a monitor ADC no other has."""
+    undoing the other's commands): several on one host each name a segment and, on real
+    buses, a DAC and a monitor ADC no other has (an emulated bus is each process's own)."""
     path = tmp_path / "hosts.toml"
     path.write_text(f"""\
 robot = "inst"
