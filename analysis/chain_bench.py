@@ -49,7 +49,7 @@ from analysis.chain_eval import default_settings, evaluate_chain, real_time_fact
 from model.chain_parameters import MAX_SEGMENTS
 from schemas.config_files import read_toml
 from services.runtime.robot_file import load_robot, robot_path
-from sim.chain_scenario import ChainScenario, chain_scenario_named, default_chain_scenarios_path
+from sim.chain_scenario import ChainScenario, chain_scenario_named, write_chain_scenarios
 
 BASE_ROBOT = "arm3"
 BASE_SCENARIO = "arm3_open"
@@ -93,23 +93,14 @@ def circle_scenario_file(robot_file: Path, n_segments: int, folder: Path) -> Pat
     """sim/scenarios_arm.toml's [defaults] and one closed-loop scenario ``circle_xN`` on the
     robot file: the tip on arm3_circle's 0.1 Hz circle scaled to the arm (radius 10 mm per
     segment, its centre 1 mm per segment below the straight tip), wires where they fit."""
-    base = default_chain_scenarios_path().read_text()
-    defaults = base[base.index("\nformat = 1\n"):base.index("# ---- open loop")]
     length_m = load_robot(robot_file).chain.segments[0].length_m
-    path = folder / f"circle_x{n_segments}.toml"
-    path.write_text(defaults + f"""
-[scenario.circle_x{n_segments}]
-robot = "{robot_file}"
-input = "tip"
-duration_s = 63.0
-wires = {"true" if n_segments <= MAX_WIRED_SEGMENTS else "false"}
-[scenario.circle_x{n_segments}.tip]
-center_m = [0.0, 0.0, {n_segments * (length_m - 0.001):.4f}]
-radius_m = {0.01 * n_segments:.3f}
-frequency_hz = 0.1
-ramp_s = 5.0
-""")
-    return path
+    return write_chain_scenarios(folder / f"circle_x{n_segments}.toml", {
+        f"circle_x{n_segments}": {
+            "robot": str(robot_file), "input": "tip", "duration_s": 63.0,
+            "wires": n_segments <= MAX_WIRED_SEGMENTS,
+            "tip": {"center_m": [0.0, 0.0, round(n_segments * (length_m - 0.001), 4)],
+                    "radius_m": round(0.01 * n_segments, 3), "frequency_hz": 0.1,
+                    "ramp_s": 5.0}}})
 
 
 def bench_eval(scenario: ChainScenario, rounds: int) -> dict[str, float]:

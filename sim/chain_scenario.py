@@ -20,6 +20,7 @@ from typing import Literal
 
 import msgspec
 import numpy as np
+import tomli_w
 
 from model.chain_dynamics import forward_kinematics
 from model.chain_parameters import ChainParameters, SegmentParameters
@@ -183,6 +184,16 @@ def load_chain_scenarios(path: str | Path | None = None) -> dict[str, ChainScena
                               f"{len(scenario.pressure.amplitude_psi)}")
         out[name] = scenario
     return out
+
+
+def write_chain_scenarios(path: Path, scenarios: dict[str, dict]) -> Path:
+    """A scenario file at ``path`` of the packaged one's format and [defaults] (its header's
+    terms) with the scenarios given (name -> its table, merged onto the defaults when
+    loaded): the way a benchmark or a test makes an arm scenario of its own."""
+    data = read_toml(default_chain_scenarios_path())
+    path.write_text(tomli_w.dumps({"format": data["format"], "defaults": data["defaults"],
+                                   "scenario": scenarios}))
+    return path
 
 
 def chain_scenario_named(name: str, path: str | Path | None = None) -> ChainScenario:

@@ -5,6 +5,7 @@ what the chain fusion does with a stuck or silent device (sim/scenarios_arm_faul
 from __future__ import annotations
 
 import time
+import tomllib
 from importlib import resources
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from sim.chain_scenario import (
     default_chain_scenarios_path,
     load_chain_scenarios,
     simulate,
+    write_chain_scenarios,
 )
 from sim.chain_sensors import (
     ChainImuModel,
@@ -39,24 +41,14 @@ from sim.rigs.chain_imu import ChainImuRig, ChainTruthFollower
 FAULTS_FILE = Path(str(resources.files("sim").joinpath("scenarios_arm_faults.toml")))
 
 
-def _scenario_file(tmp_path: Path, faults: str) -> Path:
-    """A copy of the arm scenarios' [defaults] with one scenario of ``faults``."""
-    base = default_chain_scenarios_path().read_text()
-    defaults = base[base.index("\nformat = 1\n"):base.index("# ---- open loop")]
-    path = tmp_path / "faults.toml"
-    path.write_text(defaults + f"""
-[scenario.bad]
-input = "pressure"
-duration_s = 10.0
-faults = [ {faults} ]
-[scenario.bad.pressure]
-pattern = "twist"
-period_s = 20.0
-amplitude_psi = [15.0, 15.0, 15.0]
-direction0_deg = 0.0
-step_deg = 60.0
-""")
-    return path
+def _scenario_file(tmp_path: Path, fault: str) -> Path:
+    """The arm scenarios' [defaults] with one scenario of ``fault`` (a TOML inline table)."""
+    return write_chain_scenarios(tmp_path / "faults.toml", {"bad": {
+        "input": "pressure", "duration_s": 10.0,
+        "faults": [tomllib.loads(f"fault = {fault}")["fault"]],
+        "pressure": {"pattern": "twist", "period_s": 20.0,
+                     "amplitude_psi": [15.0, 15.0, 15.0], "direction0_deg": 0.0,
+                     "step_deg": 60.0}}})
 
 
 def test_the_fault_file_differs_from_the_arm_scenarios_only_by_its_scenarios():
