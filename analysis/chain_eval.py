@@ -168,16 +168,14 @@ def wire_baseline(scenario: ScoredArm, run: OpenLoopRun, ticks: np.ndarray,
     rest = rest_mean([r.lengths_m for r in rows if r.t_stamp_s <= calibration_s], "wire",
                      scenario.name, calibration_s)
     latest = _latest(_readings(run), "wire", ticks)
-    readings = [r for r in latest if r is not None]
-    # a segment whose wires are out (NaN: a dropout) holds its last lengths, alone as it is
-    lengths = iter(held_where_missing(np.array([r.lengths_m for r in readings]), rest)
-                   if readings else [])
+    have = [k for k, r in enumerate(latest) if r is not None]   # ticks before the first: 0
     out = np.zeros((ticks.size, 2 * robot.chain.n_segments))
-    for k, r in enumerate(latest):
-        if r is None:
-            continue
-        held = next(lengths)
-        out[k] = np.concatenate([inv @ (held[j] - rest[j]) for j, inv in enumerate(inverse)])
+    if not have:
+        return out
+    # a segment whose wires are out (NaN: a dropout) holds its last lengths, alone as it is
+    held = held_where_missing(np.array([latest[k].lengths_m for k in have]), rest)
+    for k, lengths in zip(have, held, strict=True):
+        out[k] = np.concatenate([inv @ (lengths[j] - rest[j]) for j, inv in enumerate(inverse)])
     return out
 
 

@@ -108,9 +108,6 @@ class FaultWindow:
         #: per stuck window (its position), the rows' values at its first sample
         self.held: dict[int, tuple[np.ndarray, ...]] = {}
 
-    def __bool__(self) -> bool:
-        return bool(self.windows)
-
     def apply(self, ks: range, arrays: tuple[np.ndarray, ...]) -> np.ndarray | None:
         """Apply the faults to the readings of samples ``ks`` in place: ``arrays`` each
         (len(ks), devices, 3), row i sample ks[i]. Returns (len(ks),) bool, True where every
