@@ -37,8 +37,7 @@ def sim_latency(n_segments: int, folder: Path, sim_s: float) -> dict:
     scenarios = circle_scenario_file(robot, n_segments, folder)
     port = _free_port()
     hosts = folder / f"hosts_x{n_segments}.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
-                     .replace('robot = "trunk"', f'robot = "bench{port}"'))
+    hosts.write_text(default_hosts_text(port, f"bench{port}"))
     argv = [sys.executable, "-m", "orchestration.cli", "sim", "--robot-file", str(robot),
             "--scenarios", str(scenarios), "--scenario", f"circle_x{n_segments}",
             "--duration", str(sim_s), "--hosts", str(hosts), "--json"]

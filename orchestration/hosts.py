@@ -50,8 +50,20 @@ class Deployment(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     hosts: dict[str, HostSpec] = {}
 
 
-def default_hosts_text() -> str:
-    return resources.files("orchestration").joinpath("hosts.toml").read_text()
+#: the packaged hosts file's router endpoint and robot name (``default_hosts_text`` moves them)
+DEFAULT_ROUTER = "127.0.0.1:7447"
+DEFAULT_ROBOT = "trunk"
+
+
+def default_hosts_text(port: int | None = None, robot: str | None = None) -> str:
+    """The packaged hosts file; with ``port``, its router on 127.0.0.1:PORT, and with
+    ``robot``, that robot's name: a run of its own beside another (tests, benchmarks)."""
+    text = resources.files("orchestration").joinpath("hosts.toml").read_text()
+    if port is not None:
+        text = text.replace(DEFAULT_ROUTER, f"127.0.0.1:{port}")
+    if robot is not None:
+        text = text.replace(f'robot = "{DEFAULT_ROBOT}"', f'robot = "{robot}"')
+    return text
 
 
 def load_deployment(path: str | Path | None = None) -> tuple[Deployment, str]:

@@ -32,9 +32,22 @@ def _private_hosts(tmp_path) -> tuple[str, int]:  # noqa: ANN001
     """The packaged hosts file on a port and robot name of this test's own."""
     hosts = tmp_path / "hosts.toml"
     port = free_port()
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
-                     .replace('robot = "trunk"', f'robot = "arm{port}"'))
+    hosts.write_text(default_hosts_text(port, f"arm{port}"))
     return str(hosts), port
+
+
+def _arm_sim_json(tmp_path, timeout_s: float, *args: str) -> dict:  # noqa: ANN001
+    """``softfuse sim --robot-file arm3 ARGS --json`` on a private port, to its end: its JSON
+    report (it exited 0 and printed no traceback)."""
+    hosts, _port = _private_hosts(tmp_path)
+    sim = start_sim("--robot-file", "arm3", *args, "--json", "--hosts", hosts)
+    try:
+        out, err = sim.communicate(timeout=timeout_s)
+    finally:
+        kill_sim(sim)
+    assert sim.returncode == 0, err[-3000:]
+    assert "Traceback" not in err
+    return json.loads(out.strip().splitlines()[-1])
 
 
 @pytest.mark.timeout(180)
@@ -42,15 +55,7 @@ def test_softfuse_sim_runs_an_arm_and_scores_it_against_its_truth(tmp_path):
     """arm3_open's first 12 s through the router: chain_world publishes the arm's set points
     and truth, chain_imu and chain_wire read the IMUs and the wires through their drivers on
     emulated chips, chain_fusion estimates; every segment within issue 17's targets."""
-    hosts, _port = _private_hosts(tmp_path)
-    sim = start_sim("--robot-file", "arm3", "--duration", "12", "--json", "--hosts", hosts)
-    try:
-        out, err = sim.communicate(timeout=150)
-    finally:
-        kill_sim(sim)
-    assert sim.returncode == 0, err[-3000:]
-    assert "Traceback" not in err
-    r = json.loads(out.strip().splitlines()[-1])
+    r = _arm_sim_json(tmp_path, 150, "--duration", "12")
     assert r["robot"] == "arm3" and r["scenario"] == "arm3_open" and r["calibrated"]
     assert r["estimates"] >= 0.8 * 50 * 12  # 50 Hz from the first sample on
     assert r["decode_errors"] == 0 and r["restarts"] == {}
@@ -80,16 +85,7 @@ def test_softfuse_sim_closes_the_arms_loop_through_its_services(tmp_path):
     regulators the world follows; the estimate and the tracking are scored. Real-time
     processes on a 2-core machine: the bounds hold with the machine loaded (the quiet
     machine's figures are in the README)."""
-    hosts, _port = _private_hosts(tmp_path)
-    sim = start_sim("--robot-file", "arm3", "--scenario", "arm3_circle", "--duration", "25",
-                    "--json", "--hosts", hosts)
-    try:
-        out, err = sim.communicate(timeout=200)
-    finally:
-        kill_sim(sim)
-    assert sim.returncode == 0, err[-3000:]
-    assert "Traceback" not in err
-    r = json.loads(out.strip().splitlines()[-1])
+    r = _arm_sim_json(tmp_path, 200, "--scenario", "arm3_circle", "--duration", "25")
     assert r["scenario"] == "arm3_circle" and r["restarts"] == {}
     assert r["decode_errors"] == 0, r
     for s in r["segments"]:

@@ -63,8 +63,7 @@ def recorded(tmp_path_factory) -> Path:
     port = free_port()
     robot = f"arm{port}"
     hosts = folder / "hosts.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
-                     .replace('robot = "trunk"', f'robot = "{robot}"'))
+    hosts.write_text(default_hosts_text(port, robot))
     path = folder / "arm3_open.mcap"
     sim = start_sim("--robot-file", "arm3", "--duration", str(DURATION_S), "--json", "--hosts",
                     str(hosts))

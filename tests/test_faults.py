@@ -157,8 +157,7 @@ def test_fusion_imu_wire_and_router_killed_under_the_supervisor_recover(tmp_path
     port = free_port()
     robot = f"fault{port}"
     hosts = tmp_path / "hosts.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}")
-                     .replace('robot = "trunk"', f'robot = "{robot}"')
+    hosts.write_text(default_hosts_text(port, robot)
                      + f"\n[hosts.sim.restart]\nhealthy_after_s = {HEALTHY_AFTER_S}\n")
     duration_s = RUN_LIMIT_S
     scenarios = tmp_path / "long.toml"

@@ -86,7 +86,7 @@ def test_fuzzing_every_subscribed_key_of_a_running_sim(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     hosts = tmp_path / "hosts.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{port}"))
+    hosts.write_text(default_hosts_text(port))
     scenarios = tmp_path / "short.toml"
     scenarios.write_text(default_scenarios_path().read_text()
                          .replace("duration_s = 60.0", "duration_s = 30.0"))

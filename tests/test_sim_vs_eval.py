@@ -20,7 +20,7 @@ def _sim_json(tmp_path, scenario: str) -> tuple[dict, object]:
         default_scenarios_path().read_text().replace("duration_s = 60.0", "duration_s = 20.0")
     )
     hosts = tmp_path / "hosts.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{free_port()}"))
+    hosts.write_text(default_hosts_text(free_port()))
     run = subprocess.run(
         [sys.executable, "-m", "orchestration.cli", "sim", "--scenario", scenario,
          "--scenarios", str(scenarios), "--hosts", str(hosts), "--duration", "20", "--json"],

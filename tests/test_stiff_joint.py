@@ -200,7 +200,7 @@ def test_softfuse_sim_runs_the_stiff_joint(stiff_file, tmp_path):
     """A short ``softfuse sim --joint FILE``: every service a process, the plant integrating
     the stiff joint in real time; the REKF follows it."""
     hosts = tmp_path / "hosts.toml"
-    hosts.write_text(default_hosts_text().replace("127.0.0.1:7447", f"127.0.0.1:{free_port()}"))
+    hosts.write_text(default_hosts_text(free_port()))
     run = subprocess.run(
         [sys.executable, "-m", "orchestration.cli", "sim", "--joint", str(stiff_file),
          "--hosts", str(hosts), "--duration", "5", "--json"],

@@ -9,7 +9,7 @@ import time
 
 import zenoh
 
-from conftest import Received, _spawn, _spawn_emulated, _stop, wait_matching, wait_until
+from conftest import Received, _spawn, _spawn_emulated, _stop, reap, wait_matching, wait_until
 from model.parameters import PSI_TO_PA
 from orchestration.supervisor import wait_for_tcp
 from schemas import (
@@ -143,10 +143,7 @@ def test_valves_clamp_vent_on_silence_estop_and_sigterm(endpoint):
             for entity in (*subs, cmd, estop):
                 entity.undeclare()
     finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        reap(procs)
 
 
 def test_a_segments_valves_keep_to_its_keys_and_obey_the_robots_estop(endpoint):
@@ -221,7 +218,4 @@ def test_a_segments_valves_keep_to_its_keys_and_obey_the_robots_estop(endpoint):
             for entity in (*subs, mine, *others, robot_estop, own_estop, other_estop):
                 entity.undeclare()
     finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        reap(procs)
