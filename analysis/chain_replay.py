@@ -58,7 +58,12 @@ from schemas import (
     keys,
 )
 from services.fusion.chain_estimator import ChainEstimator, ChainFusionSettings
-from services.fusion.chain_service import ChainFusionParams, RoundAssembler, imu_rows
+from services.fusion.chain_service import (
+    ArmInput,
+    ChainFusionParams,
+    RoundAssembler,
+    imu_rows,
+)
 from services.runtime.robot_file import Robot
 from sim.chain_plant import tip_positions_m
 from sim.chain_scenario import OpenLoopRun
@@ -242,7 +247,7 @@ def fuse_arm(streams: ArmStreams, robot: Robot, settings: ChainFusionSettings,
     shift_s = (base_ns - t0) * _NS
     imu_rounds = RoundAssembler(n + 1, 6, lambda t, r: offer_imu(t + shift_s, r), round_wait_s)
     wire_rounds = RoundAssembler(n, 3, lambda t, r: offer_wire(t + shift_s, r), round_wait_s)
-    pressures, pressure_t_s = np.zeros((n, 3)), -math.inf
+    pressures = ArmInput(n, est.offer_pressure)
     period = 1.0 / rate_hz
     ticks, q, sigma = [], [], []
     next_tick = None
@@ -261,9 +266,7 @@ def fuse_arm(streams: ArmStreams, robot: Robot, settings: ChainFusionSettings,
         elif kind == _WIRE:
             wire_rounds.add(t_ns - base_ns, m.segment - 1, m.lengths_m)
         else:   # one input stream for the arm, as the service offers it
-            pressures[keys.segment_of(relative) - 1] = m.pressure_pa
-            pressure_t_s = max(pressure_t_s, t_s)
-            est.offer_pressure(pressure_t_s, pressures.copy())
+            pressures.add(t_s, keys.segment_of(relative), m.pressure_pa)
         if next_tick is None and (imus or wires or imu_rounds.partial or wire_rounds.partial):
             next_tick = t_s + period   # the service publishes from its first sample on
     spent += time.perf_counter() - start

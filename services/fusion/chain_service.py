@@ -155,6 +155,24 @@ class RoundAssembler:
             self.offer(stamp * NS, rows)
 
 
+class ArmInput:
+    """The arm's chamber input as one stream from each segment's own messages (its valve
+    service's ``segment/{j}/valves/applied`` or ``measured``): every segment's newest, offered
+    as (N, 3) at each message, the stamps kept in order across the segments' hosts (a
+    message stamped before the last offer is offered at the last offer's stamp)."""
+
+    def __init__(self, n_segments: int, offer: Callable[[float, np.ndarray], None]) -> None:
+        self.pressures = np.zeros((n_segments, 3))  # [Pa] before the first: the arm at rest
+        self.t_s = -math.inf
+        self.offer = offer
+
+    def add(self, t_s: float, segment: int, pressure_pa: tuple[float, float, float]) -> None:
+        """Segment ``segment`` (1..N)'s pressures [Pa], stamped t_s [s]."""
+        self.pressures[segment - 1] = pressure_pa
+        self.t_s = max(self.t_s, t_s)
+        self.offer(self.t_s, self.pressures.copy())
+
+
 def partition(names: list[list], every: list, field: str, source: str) -> list[list[int]]:
     """``names`` (lists of devices or segments read together, one list per host) as rows of
     ``every``'s: a ConfigError naming ``field`` unless each of ``every`` is in exactly one."""
@@ -216,8 +234,7 @@ class ChainFusionService(Service):
                                  self.NAME) if params.wire_groups else None)
         self.imus = RoundAssembler(n + 1, 6, self._offer_imu, params.round_wait_s, imu_groups)
         self.wires = RoundAssembler(n, 3, self._offer_wire, params.round_wait_s, wire_groups)
-        self.pressures = np.zeros((n, 3))
-        self.pressure_t_s = -math.inf
+        self.pressures = ArmInput(n, self.estimator.offer_pressure)
         self.publish = node.publisher(keys.CHAIN_ESTIMATE, ChainEstimate)
         node.stats.report_counters(self._counters)
         chamber = params.estimator.pressure_input == "chamber"
@@ -267,10 +284,7 @@ class ChainFusionService(Service):
         if j is None or not 1 <= j <= self.n:
             return
         with self.lock:
-            self.pressures[j - 1] = m.pressure_pa
-            # one input stream for the arm: stamps kept in order across the segments' hosts
-            self.pressure_t_s = max(self.pressure_t_s, m.t_ns * NS)
-            self.estimator.offer_pressure(self.pressure_t_s, self.pressures.copy())
+            self.pressures.add(m.t_ns * NS, j, m.pressure_pa)
 
     def run(self) -> None:
         for _ in self.node.every(self.params.estimate_rate_hz):
