@@ -265,7 +265,7 @@ def message_type(key: str) -> type[Message]:
         access-control rule that names ``softfuse/*/valves/command``, which does not include
         it), so no sample of a wildcard key is taken as a message.
     """
-    if any("*" in chunk for chunk in key.split("/")):
+    if "*" in key:   # no chunk of a sample's key holds one (``_SEGMENT``)
         raise KeyError(f"{key!r} is a key expression with wildcards, not a sample's key")
     relative = relative_key(key)
     for pattern, cls in REGISTRY.items():
