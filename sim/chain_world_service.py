@@ -86,6 +86,11 @@ class ChainWorldService(Service):
         #: publish the set points the arm follows on segment/{j}/valves/applied (false when
         #: each segment has a valve service of its own, which publishes what it wrote there)
         publish_applied: bool = True
+        #: the processes whose chips follow this world's truth, waited for before t = 0
+        #: (their Health shows a read): by default chain_imu and chain_wire where they are
+        #: the sources; an arm whose sensors sit on several hosts names each ("chain_imu",
+        #: "chain_imu.2"), or a late host's IMUs would miss the rest the fusion calibrates on
+        chip_readers: list[str] = []
         #: closed loop, the set points the arm follows: the controller's commands
         #: (segment/{j}/valves/command) or what each segment's valve service's emulated DAC
         #: tells its regulators (segment/{j}/sim/regulators; the world publishes no applied)
@@ -134,9 +139,10 @@ class ChainWorldService(Service):
         self.events: queue.Queue = queue.Queue(maxsize=8)
         #: the services that read their chips for this world (chain_imu, chain_wire): set once
         #: their Health shows a read (a failed one: before t = 0 the chips have no sample)
-        self.chips_reading = {name: threading.Event() for name, source in
-                              (("chain_imu", params.imu_source),
-                               ("chain_wire", params.wire_source)) if source == "service"}
+        readers = params.chip_readers or [name for name, source in (
+            ("chain_imu", params.imu_source), ("chain_wire", params.wire_source))
+            if source == "service"]
+        self.chips_reading = {name: threading.Event() for name in readers}
         for name in self.chips_reading:
             node.subscribe(keys.health(name), self._on_health)
         #: with setpoints = "valves": set once segment j's valve service has said its state

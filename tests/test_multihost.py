@@ -346,6 +346,9 @@ def _arm_hosts_file(lab: Lab, path: Path) -> str:
     emulation = 'arm_scenario = "arm3_circle"'
     controller = "control_rate_hz = 100.0, p_max_psi = 35.0"  # the scenario's
     groups = '[["base", "end1"], ["end2", "end3"]]'   # the hosts' IMUs
+    # t = 0 once both hosts read their chips (a late host's IMUs would miss the rest)
+    world = ('scenario = "arm3_circle", imu_source = "service", publish_applied = false, '
+             'chip_readers = ["chain_imu", "chain_imu.2"]')
     imus_of = {"pi-low": '\nparams."chain_imu.2" = { robot_file = "arm3", devices = '
                          '["end2", "end3"] }'}
     valve_hosts = "".join(f"""
@@ -365,7 +368,7 @@ services = ["chain_world", "chain_imu", "chain_fusion", "chain_lqg"]
 zenoh = {{ {client} }}
 emulated = true
 emulation = {{ {emulation} }}
-params.chain_world = {{ scenario = "arm3_circle", imu_source = "service", publish_applied = false }}
+params.chain_world = {{ {world} }}
 params.chain_imu = {{ robot_file = "arm3", devices = ["base", "end1"] }}
 params.chain_fusion = {{ robot_file = "arm3", estimate_rate_hz = 100.0, imu_groups = {groups} }}
 params.chain_lqg = {{ robot_file = "arm3", controller = {{ {controller} }} }}
@@ -452,15 +455,26 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
             # the loop across the hosts: every segment's valves armed by chain_lqg, on the
             # estimates of IMUs read on two hosts
             assert wait_until(lambda: all(driving(j) for j in (1, 2, 3)), 60.0), _tails(logs)
+
+            def low_imus_publish() -> bool:
+                """pi-low's chain_imu.2 has published both of its IMUs (its chips read a truth
+                that crosses the bridge: it may start reading after the others)."""
+                with lock:
+                    low = health.get("chain_imu.2")
+                return low is not None and {"imu/end2/raw", "imu/end3/raw"} <= {
+                    keys.relative_key(k) for k, n in low.published.items() if n > 0}
+
+            wait_until(low_imus_publish, 30.0)
             with lock:
                 imus_low, fusion = health.get("chain_imu.2"), health.get("chain_fusion")
             assert imus_low is not None and imus_low.host == "pi-low", health.keys()
-            assert {"imu/end2/raw", "imu/end3/raw"} <= {
-                keys.relative_key(k) for k, n in imus_low.published.items() if n > 0}, imus_low
+            assert low_imus_publish(), imus_low
             assert fusion is not None and fusion.counters.get("partial.imu", 0) > 0, fusion
-            time.sleep(3.0)   # the loop running, before any cut
+            window_ns = time.time_ns()   # the 3 s scored: the loop running, before any cut
+            time.sleep(3.0)
             with lock:
-                estimate, truth = dict(bends["estimate"]), dict(bends["truth"])
+                estimate = {t: q for t, q in bends["estimate"].items() if t >= window_ns}
+                truth = dict(bends["truth"])
             errors = _bend_errors_deg(estimate, truth)
             bend_rmse_deg = np.sqrt(np.mean(errors ** 2, axis=0))
             assert errors.shape[0] >= 100 and bend_rmse_deg.max() <= 0.5, bend_rmse_deg
