@@ -173,6 +173,45 @@ def test_on_the_hat_cs_is_low_around_every_transfer_and_reset_is_pulsed_first():
     assert sum(1 for mosi, _ in emu.frames if mosi[0] == 0x12) == 2
 
 
+class _CountingTime(FakeTime):
+    """FakeTime that counts the sleeps."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sleeps = 0
+
+    def sleep(self, s: float) -> None:
+        self.sleeps += 1
+        super().sleep(s)
+
+
+def test_drdy_wakes_the_host_at_the_conversions_end_without_polling():
+    """The real line blocks on DRDY's falling edge; the emulated one sleeps until the chip's
+    next conversion ends (1 ms at a time at most) instead of polling every 50 us."""
+    t = _CountingTime()
+    emu, cs, reset = _hat(t)
+    adc = Ads1263(emu, "/dev/spidev0.0", sleep=t.sleep, clock=t.clock, cs=cs, reset=reset,
+                  drdy=emu.drdy)
+    adc.configure(data_rate_sps=100)
+    adc.select(0)
+    assert emu.drdy.wait_low(1.0)
+    first = t.now
+    adc.read_frame()                       # the conversion read: DRDY high again
+    assert emu.drdy.get_value() == 1
+    t.sleeps = 0
+    assert emu.drdy.wait_low(1.0)
+    # the next conversion ends one period (10 ms at 100 SPS) after the first
+    assert t.now - first == pytest.approx(0.01, abs=1e-9)
+    assert t.sleeps <= 11                 # at most 1 ms a sleep; polling took 200
+    # stopped, DRDY never falls by itself: the wait polls until its timeout, then says so
+    adc.read_frame()
+    cs.set_value(0)
+    emu.xfer2([0x0A])                      # STOP1
+    cs.set_value(1)
+    t.sleep(0.02)
+    assert emu.drdy.wait_low(0.002) is False
+
+
 def test_the_old_driver_on_the_hat_finds_no_chip():
     t = FakeTime()
     emu, cs, reset = _hat(t)

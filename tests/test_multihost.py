@@ -464,12 +464,18 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
                 return low is not None and {"imu/end2/raw", "imu/end3/raw"} <= {
                     keys.relative_key(k) for k, n in low.published.items() if n > 0}
 
-            wait_until(low_imus_publish, 30.0)
+            def fused_two_hosts() -> bool:
+                """The fusion's health (1 Hz) counts rounds of one host's IMUs (partial)."""
+                with lock:
+                    fusion = health.get("chain_fusion")
+                return fusion is not None and fusion.counters.get("partial.imu", 0) > 0
+
+            wait_until(lambda: low_imus_publish() and fused_two_hosts(), 30.0)
             with lock:
                 imus_low, fusion = health.get("chain_imu.2"), health.get("chain_fusion")
             assert imus_low is not None and imus_low.host == "pi-low", health.keys()
             assert low_imus_publish(), imus_low
-            assert fusion is not None and fusion.counters.get("partial.imu", 0) > 0, fusion
+            assert fused_two_hosts(), fusion
             window_ns = time.time_ns()   # the 3 s scored: the loop running, before any cut
             time.sleep(3.0)
             with lock:

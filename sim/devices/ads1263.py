@@ -180,7 +180,7 @@ class Ads1263Emulator:
         self.cs: EmulatedLine | None = None
         self.reset_line: EmulatedLine | None = None
         self.drdy = EmulatedLine("DRDY", 1, clock=clock, sleep=sleep)
-        self.drdy.drive(self._drdy_level)
+        self.drdy.drive(self._drdy_level, self._next_drdy_low_t)
         self._in_reset = False
         self._reset_low_t = 0.0
         self._ready_t = float("-inf")
@@ -249,6 +249,15 @@ class Ads1263Emulator:
         if self._in_reset:
             return 1
         return 0 if self._completed(self.clock()) > self._drdy_ack else 1
+
+    def _next_drdy_low_t(self) -> float | None:
+        """When DRDY falls without the host acting: the end of the conversion after the last
+        one read (conversion k ends at t_first + (k - 1) period); None while in reset, stopped
+        or after a pulse conversion was read."""
+        if self._in_reset or self._t_first is None or (self._pulse and self._drdy_ack >= 1):
+            return None
+        t = self._t_first + self._drdy_ack * self._period_s
+        return None if self._stop_t is not None and t > self._stop_t else t
 
     # --- state ------------------------------------------------------------------------------
 

@@ -4,6 +4,10 @@ An ``EmulatedLine`` is what ``drivers.gpio.OutputLine``/``InputLine`` describe: 
 it with ``set_value`` (CS, RESET) and the emulated chip hears every change through
 ``on_change``; or the chip drives it (DRDY: ``drive(source)``, the level then computed from the
 chip's state and clock at each read) and the host reads it with ``get_value``/``wait_low``.
+A chip that knows when its level will next fall (an ADC's next conversion) says so
+(``drive(source, next_low)``), and ``wait_low`` sleeps until then, as the real line blocks on
+its falling edge, instead of polling every ``poll_s`` (a 20 kHz Python loop that took a fifth
+of a core per emulated ADC).
 Every level the host drives is kept in ``transitions`` as (time, level) for traces.
 """
 
@@ -25,8 +29,12 @@ class EmulatedLine:
     clock, sleep : callable
         The emulation's clock and sleep (seconds): ``wait_low`` polls a chip-driven level.
     poll_s : float
-        ``wait_low``'s polling period.
+        ``wait_low``'s polling period while the chip cannot say when its level falls.
     """
+
+    #: the longest ``wait_low`` sleeps on a chip's ``next_low`` before it looks again (another
+    #: thread may act on the chip meanwhile) [s]
+    MAX_SLEEP_S = 1e-3
 
     def __init__(self, name: str, value: int = 1, *,
                  clock: Callable[[], float] = time.monotonic,
@@ -37,14 +45,19 @@ class EmulatedLine:
         self.poll_s = poll_s
         self._value = 1 if value else 0
         self._source: Callable[[], int] | None = None
+        self._next_low: Callable[[], float | None] | None = None
         self._listeners: list[Callable[[int, int], None]] = []
         self.transitions: list[tuple[float, int]] = []
 
     # --- the chip's side --------------------------------------------------------------------
 
-    def drive(self, source: Callable[[], int]) -> None:
-        """The chip drives the line from now on: its level is ``source()``."""
+    def drive(self, source: Callable[[], int],
+              next_low: Callable[[], float | None] | None = None) -> None:
+        """The chip drives the line from now on: its level is ``source()``; ``next_low()``,
+        if given, is the clock's time at which the level will be low if the host does nothing
+        (None: not without the host)."""
         self._source = source
+        self._next_low = next_low
 
     def on_change(self, listener: Callable[[int, int], None]) -> None:
         """Call ``listener(old, new)`` on every level the host drives."""
@@ -66,10 +79,14 @@ class EmulatedLine:
     def wait_low(self, timeout_s: float) -> bool:
         deadline = self.clock() + timeout_s
         while self.get_value() != 0:
-            remaining = deadline - self.clock()
+            now = self.clock()
+            remaining = deadline - now
             if remaining <= 0:
                 return False
-            self.sleep(min(self.poll_s, remaining))
+            low_t = self._next_low() if self._next_low is not None else None
+            step = self.poll_s if low_t is None else min(max(low_t - now, self.poll_s),
+                                                         self.MAX_SLEEP_S)
+            self.sleep(min(step, remaining))
         return True
 
     def close(self) -> None:
