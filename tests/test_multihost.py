@@ -295,10 +295,12 @@ def test_the_loop_across_four_hosts_and_a_cut_link(lab, tmp_path, mode):
     assert max(vents_ms) <= WATCHDOG_MS + 50.0, vents_ms
     # control comes back by itself: the sessions' 1 s lease closes the dead link and the
     # client reconnects every 100-250 ms (ZenohSettings), instead of waiting on TCP's
-    # retransmission back-off, which grows with the length of the cut. Over mutual TLS a cut
-    # longer than the lease has been measured to take 1.5-3 s to recover (0.1 s in other
-    # runs), the plain TCP links at most 0.2 s: not understood yet, so TLS is held to 5 s
-    # and its figures are printed (an open point of the hardware issue's notes)
+    # retransmission back-off, which grows with the length of the cut. The slow recoveries
+    # (about 1.1 s, and 2.2 s in a CI run) were traced with RUST_LOG=zenoh_transport=debug:
+    # an attempt begun in the cut sends an ARP request that is lost, the kernel asks again
+    # 1 s later (retrans_time_ms), and attempts made meanwhile wait on it until
+    # open_timeout_ms (1 s then, 0.4 s now) ends them; so about 1 s + 0.4 s + 0.25 s at worst.
+    # TLS is held to 5 s as before (1.1-1.55 s measured with the 0.4 s timeout)
     assert max(resumes_s) <= (2.0 if mode == "usrpwd" else 5.0), resumes_s
     assert not hung, hung  # each host's log tail, with its processes' stacks
     for host, p in procs.items():
@@ -423,11 +425,15 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
 
     bends: dict[str, dict[int, list[float]]] = {"estimate": {}, "truth": {}}
 
+    heard_s: list[float] = []   # when the laptop heard each chain/estimate
+
     def on_bends(sample: zenoh.Sample) -> None:
         m = decode(str(sample.key_expr), sample.payload.to_bytes())
         kind = "truth" if isinstance(m, SimChainTruth) else "estimate"
         with lock:
             bends[kind][m.t_ns] = [math.hypot(g.bend_x_rad, g.bend_y_rad) for g in m.segments]
+            if kind == "estimate":
+                heard_s.append(time.time())
 
     def driving(j: int, after_ns: int = 0) -> bool:
         """A status of segment j's valves armed and driving, published at or after after_ns."""
@@ -488,6 +494,7 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
             # 0.22), the cause not yet found (issue 17's note); the estimates do flow
             assert errors.shape[0] >= 100, errors.shape
             vents_ms, resumed_s = {}, {}
+            first_cut_s = time.time()
             for j, host in enumerate(ARM_VALVE_HOSTS, 1):
                 cut = time.time()
                 _must(_ip("link", "set", lab.veth[host], "down"))
@@ -526,6 +533,13 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
     print(f"\nfusion of two hosts' IMUs: {fusion.counters.get('partial.imu')} host rounds, "
           f"{fusion.counters.get('late.imu', 0)} late; bend RMSE over 3 s before the cuts "
           f"{np.round(bend_rmse_deg, 3).tolist()} deg")
+    # every stream through the router has been seen to stop for ~0.8 s in about a third of
+    # the runs, once, soon after the first cut's link came back (the valves of the hosts
+    # never cut vent on their watchdog then; not seen with zenoh's debug log on): not
+    # understood yet (issue 17's note), so printed
+    gaps = np.diff(heard_s)
+    print(f"\nlongest silence of chain/estimate on the laptop: {gaps.max() * 1e3:.0f} ms, "
+          f"{heard_s[int(np.argmax(gaps))] - first_cut_s:+.2f} s from the first cut")
     print(f"\narm of 3 segments, a valve host each: vented after a cut of its link "
           f"{ {j: round(v, 1) for j, v in vents_ms.items()} } ms; driven again after "
           f"{ {j: round(r, 2) for j, r in resumed_s.items()} } s")

@@ -62,9 +62,12 @@ class ZenohSettings(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     reconnect_max_ms: int = 250
     #: how long one attempt to open a link may take (TCP connect, TLS handshake, zenoh's
     #: init): an attempt begun while the cable is out is given up and tried again instead of
-    #: hanging on TCP's SYN retransmissions (1, 3, 7 s ...) once the cable is back (zenoh's
-    #: default is 10 s)
-    open_timeout_ms: int = 1000
+    #: hanging on the kernel's retransmissions (ARP's after 1 s, the SYN's after 1, 3, 7 s)
+    #: once the cable is back. It must be well under those 1 s: at 1 s, as it was, the
+    #: attempt ended just as ARP resolved, and control came back 2.2 s after the cable instead
+    #: of 1.1 s (traced in the netns test with RUST_LOG=zenoh_transport=debug); a TLS
+    #: handshake takes milliseconds (zenoh's default is 10 s)
+    open_timeout_ms: int = 400
 
     def __post_init__(self) -> None:
         for field in ("lease_ms", "reconnect_init_ms", "reconnect_max_ms", "open_timeout_ms"):
