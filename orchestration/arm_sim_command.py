@@ -287,3 +287,5 @@ def _print_report(r: dict) -> None:
     if "command_p50" in latency:
         print(f"  acquisition -> DAC written (every segment's valves): p50 "
               f"{latency['command_p50']} ms, p99 {latency['command_p99']} ms")
+    if "estimate_silence_max" in latency:
+        print(f"  longest silence between estimates: {latency['estimate_silence_max']} ms")

@@ -27,6 +27,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,16 +84,25 @@ class Latencies:
     ``estimate`` (acquisition of the newest sample behind an estimate -> it was published),
     ``estimate_beyond_lag`` (published - the estimate's own time, less the fusion's lag) and
     ``command`` (acquisition of the newest sample behind a command -> a valve service's first
-    DAC write of it: everything included). The caller holds its own lock."""
+    DAC write of it: everything included); and the longest silence between two estimates as
+    heard here (``estimate_silence_max``: a stall of the router or of the machine, which the
+    percentiles would hide). The caller holds its own lock."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock  # [s], when an estimate is heard
         self.estimate_ms: list[float] = []
         self.beyond_lag_ms: list[float] = []
         self.command_ms: list[float] = []
         self._last_source_ns: dict[str, int] = {}  # per valves/applied key: its newest source
+        self._heard_s: float | None = None
+        self.silence_max_ms = 0.0
 
     def on_estimate(self, t_ns: int, t_newest_sample_ns: int, t_published_ns: int) -> None:
         """A StateEstimate's or ChainEstimate's stamps (unstamped ones are left out)."""
+        now = self.clock()
+        if self._heard_s is not None:
+            self.silence_max_ms = max(self.silence_max_ms, (now - self._heard_s) * 1e3)
+        self._heard_s = now
         if t_newest_sample_ns and t_published_ns:
             self.estimate_ms.append((t_published_ns - t_newest_sample_ns) * 1e-6)
             self.beyond_lag_ms.append((t_published_ns - t_ns) * 1e-6)
@@ -118,6 +128,9 @@ class Latencies:
             if arr.size:
                 latency[f"{name}_p50"] = round(float(np.percentile(arr, 50)), 3)
                 latency[f"{name}_p99"] = round(float(np.percentile(arr, 99)), 3)
+                latency[f"{name}_max"] = round(float(arr.max()), 3)
+        if self._heard_s is not None:
+            latency["estimate_silence_max"] = round(self.silence_max_ms, 3)
         return latency
 
 
@@ -466,6 +479,8 @@ def _text(r: dict) -> str:
     if "command_p50" in latency:
         lines.append(f"acquisition -> DAC written (everything included): p50 "
                      f"{latency['command_p50']} ms, p99 {latency['command_p99']} ms")
+    if "estimate_silence_max" in latency:
+        lines.append(f"longest silence between estimates: {latency['estimate_silence_max']} ms")
     if r["cpu_percent"]:
         lines.append("CPU per process [% of one core]: " + ", ".join(
             f"{n} {v}" for n, v in sorted(r["cpu_percent"].items())))

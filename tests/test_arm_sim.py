@@ -86,6 +86,9 @@ def test_softfuse_sim_closes_the_arms_loop_through_its_services(tmp_path):
     processes on a 2-core machine: the bounds hold with the machine loaded (the quiet
     machine's figures are in the README)."""
     r = _arm_sim_json(tmp_path, 200, "--scenario", "arm3_circle", "--duration", "25")
+    print(f"\narm3_circle through the valves: bends "
+          f"{[s['bend_rmse_deg'] for s in r['segments']]} deg, tip tracking "
+          f"{r['tip_tracking_rmse_mm']} mm, latency {r.get('latency_ms')}")
     assert r["scenario"] == "arm3_circle" and r["restarts"] == {}
     assert r["decode_errors"] == 0, r
     for s in r["segments"]:

@@ -51,7 +51,7 @@ def test_distributed_closed_loop_tracks_like_the_offline_one(tmp_path):
     offline = evaluate(scenario, ["rekf"]).tracking_rmse_deg
     print(f"\nlqg_fast, 20 s: tracking distributed {distributed:.3f} deg, offline "
           f"{offline:.3f} deg; latency {out['latency_ms']}")
-    assert abs(distributed - offline) <= 0.25 * offline
+    assert abs(distributed - offline) <= 0.25 * offline, out["latency_ms"]
     for key in ("control/reference", "valves/command", "sim/regulators", "state/estimate"):
         row = out["messages"][f"softfuse/trunk/{key}"]
         assert row["sent"] > 1000 and row["dropped"] == 0, (key, row)
