@@ -349,7 +349,12 @@ def _arm_hosts_file(lab: Lab, path: Path) -> str:
     controller = "control_rate_hz = 100.0, p_max_psi = 35.0"  # the scenario's
     groups = '[["base", "end1"], ["end2", "end3"]]'   # the hosts' IMUs
     # t = 0 once both hosts read their chips (a late host's IMUs would miss the rest)
-    world = ('scenario = "arm3_circle", imu_source = "service", publish_applied = false, '
+    # the chambers follow what each valve host's DAC set (as softfuse sim --robot-file runs
+    # them): the fusion's input is then the plant's, slew limit and vents included. With the
+    # plant on the controller's commands instead, as it was, the slew-limited pressures the
+    # valves published and the fusion took were not the plant's, and the bends read 0.4-0.6
+    # deg against 0.05-0.10 on one host (the "split-host" error of issue 17's notes)
+    world = ('scenario = "arm3_circle", imu_source = "service", setpoints = "valves", '
              'chip_readers = ["chain_imu", "chain_imu.2"]')
     imus_of = {"pi-low": '\nparams."chain_imu.2" = { robot_file = "arm3", devices = '
                          '["end2", "end3"] }'}
@@ -489,9 +494,11 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
                 truth = dict(bends["truth"])
             errors = _bend_errors_deg(estimate, truth)
             bend_rmse_deg = np.sqrt(np.mean(errors ** 2, axis=0))
-            # the bends are reported, not held: with the IMUs on two hosts they read 0.05-0.10
-            # deg in most runs but 0.35-0.63 deg in some (a clean-clone CI run: 0.50, 0.55,
-            # 0.22), the cause not yet found (issue 17's note); the estimates do flow
+            # the bends are reported, not held: with the plant on the valves' DACs they read
+            # 0.05-0.15 deg in 8 of 11 runs, but 0.36-0.65 in segments 1 and 2 in the other
+            # three (an oscillation, std 0.4-0.6 deg and mean near 0, that trades segment 1
+            # against 2; segment 3 stays at 0.1): its cause is not yet found (issue 17's note);
+            # the estimates do flow
             assert errors.shape[0] >= 100, errors.shape
             vents_ms, resumed_s = {}, {}
             first_cut_s = time.time()
