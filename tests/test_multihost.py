@@ -541,12 +541,16 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
           f"{fusion.counters.get('late.imu', 0)} late; bend RMSE over 3 s before the cuts "
           f"{np.round(bend_rmse_deg, 3).tolist()} deg")
     # every stream through the router has been seen to stop for ~0.8 s in about a third of
-    # the runs, once, soon after the first cut's link came back (the valves of the hosts
-    # never cut vent on their watchdog then; not seen with zenoh's debug log on): not
-    # understood yet (issue 17's note), so printed
+    # the runs, once, about 1.25 s after the first cut began (as the router gave up the cut
+    # host's link: its lease, then a 250 ms flush), when that cut came ~3 s after the loop
+    # was up; not in 14 runs with the first cut 4 s later or on another host first, nor with
+    # zenoh's debug log on (the valves of the hosts never cut vent on their watchdog then):
+    # not understood yet (issue 17's note), so every silence over 0.3 s is printed
     gaps = np.diff(heard_s)
-    print(f"\nlongest silence of chain/estimate on the laptop: {gaps.max() * 1e3:.0f} ms, "
-          f"{heard_s[int(np.argmax(gaps))] - first_cut_s:+.2f} s from the first cut")
+    stalls = [(round(heard_s[i] - first_cut_s, 2), round(g * 1e3))
+              for i, g in enumerate(gaps) if g > 0.3]
+    print(f"\nlongest silence of chain/estimate on the laptop: {gaps.max() * 1e3:.0f} ms; "
+          f"over 0.3 s (s from the first cut, ms): {stalls}")
     print(f"\narm of 3 segments, a valve host each: vented after a cut of its link "
           f"{ {j: round(v, 1) for j, v in vents_ms.items()} } ms; driven again after "
           f"{ {j: round(r, 2) for j, r in resumed_s.items()} } s")
