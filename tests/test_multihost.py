@@ -495,10 +495,12 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
             errors = _bend_errors_deg(estimate, truth)
             bend_rmse_deg = np.sqrt(np.mean(errors ** 2, axis=0))
             # the bends are reported, not held: with the plant on the valves' DACs they read
-            # 0.05-0.15 deg in 8 of 11 runs, but 0.36-0.65 in segments 1 and 2 in the other
-            # three (an oscillation, std 0.4-0.6 deg and mean near 0, that trades segment 1
-            # against 2; segment 3 stays at 0.1): its cause is not yet found (issue 17's note);
-            # the estimates do flow
+            # 0.04-0.15 deg in 8 of 11 runs, but 0.36-0.65 in segments 1 and 2 in the other
+            # three, and in 8 of 13 runs scored 5 s later: a slow error (lag-1 correlation
+            # 1.0 at 100 Hz, 0.025 deg faster than 0.25 s) of the estimate, the truth smooth,
+            # segment 3 at 0.1. Not the chips' sample-and-hold (2 of 8 with every read fresh),
+            # not the world's wire stamps (2 of 7 with chain_wire reading them), never on one
+            # host: its cause is not found yet (issue 17's note); the estimates do flow
             assert errors.shape[0] >= 100, errors.shape
             vents_ms, resumed_s = {}, {}
             first_cut_s = time.time()
