@@ -189,9 +189,10 @@ def _spring_and_damper(q: np.ndarray, qd: np.ndarray, params: ChainParameters) -
 
 
 def _terms(
-    q: np.ndarray, qd: np.ndarray, params: ChainParameters
+    q: np.ndarray, qd: np.ndarray, params: ChainParameters, inertial: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """M (2N, 2N), C q_dot (2N,), G (2N,) by the forward recursion over the segments."""
+    """M (2N, 2N), C q_dot (2N,), G (2N,) by the forward recursion over the segments
+    (``inertial`` False: G alone, M and C q_dot left at 0; what the static torque needs)."""
     n = params.n_coordinates
     g_vec = np.asarray(params.gravity_mps2)
     mass = np.zeros((n, n))
@@ -203,17 +204,21 @@ def _terms(
     prefix_a = np.zeros((4, 4))   # d^2 P_(j-1)/dt^2 at q_ddot = 0
     for j, segment in enumerate(params.segments):
         block = slice(2 * j, 2 * j + 2)
-        v = qd[block]
         local = _homogeneous(
             gen.segment_poses_d2(q[2 * j], q[2 * j + 1], segment.length_m), 6)
         value = local[:, 0]                                   # (2, 4, 4): tip, body
         d1 = local[:, _INDEX[1]]                              # (2, 2, 4, 4)
-        d2 = local[:, _INDEX[2]]                              # (2, 2, 2, 4, 4)
-        vel = np.einsum("a,faij->fij", v, d1)                 # local dT/dt
-        acc = np.einsum("a,b,fabij->fij", v, v, d2)           # local d^2T/dt^2, q_ddot = 0
         # every frame f of this segment in the base frame, by the product rule
         world_d = np.einsum("aij,fjk->faik", prefix_d, value)
         world_d[:, block] += np.einsum("ij,fajk->faik", prefix, d1)
+        if not inertial:
+            gravity -= segment.mass_kg * world_d[1, :, :3, 3] @ g_vec
+            prefix, prefix_d = prefix @ value[0], world_d[0]
+            continue
+        v = qd[block]
+        d2 = local[:, _INDEX[2]]                              # (2, 2, 2, 4, 4)
+        vel = np.einsum("a,faij->fij", v, d1)                 # local dT/dt
+        acc = np.einsum("a,b,fabij->fij", v, v, d2)           # local d^2T/dt^2, q_ddot = 0
         world_a = (np.einsum("ij,fjk->fik", prefix_a, value)
                    + 2.0 * np.einsum("ij,fjk->fik", prefix_v, vel)
                    + np.einsum("ij,fjk->fik", prefix, acc))
@@ -245,7 +250,7 @@ def coriolis_vector(
 def gravity_vector(q_rad: np.ndarray, params: ChainParameters) -> np.ndarray:
     """G(q) = dV_gravity/dq [N m], (2N,)."""
     q = finite_array("q_rad", q_rad, (params.n_coordinates,))
-    return _terms(q, np.zeros_like(q), params)[2]
+    return _terms(q, np.zeros_like(q), params, inertial=False)[2]
 
 
 def dynamics(
