@@ -499,11 +499,12 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
             # three, and in 8 of 13 runs scored 5 s later: a slow error (lag-1 correlation
             # 1.0 at 100 Hz, 0.025 deg faster than 0.25 s) of the estimate, the truth smooth,
             # segment 3 at 0.1. Not the chips' sample-and-hold (2 of 8 with every read fresh),
-            # not the world's wire stamps (2 of 7 with chain_wire reading them), and gone (0 of
-            # 7, scored 5 s later) with chain_imu.2 moved to pi-high, the valves still on
-            # three hosts: it comes with the IMU process across the bridge from the world
-            # whose truth its emulated chips follow; its cause is not found yet (issue 17's
-            # note); the estimates do flow
+            # not the world's wire stamps (2 of 7 with chain_wire reading them). It comes with
+            # load: 3 of 4 runs with one busy-loop process beside the test, 0 of 7 in a quiet
+            # hour; with the two IMU groups' processes both on pi-high just as often (3 of 5
+            # loaded), with one chain_imu for all four IMUs mostly not (1 of 4, segment 3):
+            # the two groups' rounds under load, in the fusion or the emulation; its cause is
+            # not found yet (issue 17's note); the estimates do flow
             assert errors.shape[0] >= 100, errors.shape
             vents_ms, resumed_s = {}, {}
             first_cut_s = time.time()
