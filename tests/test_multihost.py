@@ -546,12 +546,14 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
     print(f"\nfusion of two hosts' IMUs: {fusion.counters.get('partial.imu')} host rounds, "
           f"{fusion.counters.get('late.imu', 0)} late; bend RMSE over 3 s before the cuts "
           f"{np.round(bend_rmse_deg, 3).tolist()} deg")
-    # every stream through the router has been seen to stop for ~0.8 s in about a third of
-    # the runs, once, about 1.25 s after the first cut began (as the router gave up the cut
-    # host's link: its lease, then a 250 ms flush), when that cut came ~3 s after the loop
-    # was up; not in 14 runs with the first cut 4 s later or on another host first, nor with
-    # zenoh's debug log on (the valves of the hosts never cut vent on their watchdog then):
-    # not understood yet (issue 17's note), so every silence over 0.3 s is printed
+    # every stream through the router has been seen to stop for ~0.8 s, once in a run,
+    # 1.25 s after pi-low's cut began (as the router gave up that link: its lease, then a
+    # 250 ms flush), never after mocap's or laptop's: pi-low has two sessions, one of them
+    # chain_imu.2, which takes the truth at 100 Hz. In a third of the runs of one hour, in 2
+    # of 5 with a busy-loop beside the test (pi-low cut first) and 1 of 6 (cut last), none
+    # in 14 quiet runs nor with zenoh's debug log on; the valves of the hosts never cut vent
+    # on their watchdog then. Not understood yet (issue 17's note): every silence of the
+    # estimates over 0.3 s is printed
     gaps = np.diff(heard_s)
     stalls = [(round(heard_s[i] - first_cut_s, 2), round(g * 1e3))
               for i, g in enumerate(gaps) if g > 0.3]
