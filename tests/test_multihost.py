@@ -495,8 +495,8 @@ def test_an_arm_with_a_valve_host_per_segment_vents_each_cut_segment(lab, tmp_pa
             errors = _bend_errors_deg(estimate, truth)
             bend_rmse_deg = np.sqrt(np.mean(errors ** 2, axis=0))
             # the bends are reported, not held: with the plant on the valves' DACs they read
-            # 0.04-0.15 deg in 8 of 11 runs, but 0.36-0.65 in segments 1 and 2 in the other
-            # three, and in 8 of 13 runs scored 5 s later: a slow error (lag-1 correlation
+            # 0.04-0.15 deg in 12 of 17 runs, but 0.36-0.65 in segments 1 and 2 in the other
+            # five, and in 13 of 23 runs scored 5 s later: a slow error (lag-1 correlation
             # 1.0 at 100 Hz, 0.025 deg faster than 0.25 s) of the estimate, the truth smooth,
             # segment 3 at 0.1. Not the chips' sample-and-hold (2 of 8 with every read fresh),
             # not the world's wire stamps (2 of 7 with chain_wire reading them). It comes with
