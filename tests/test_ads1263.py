@@ -384,3 +384,18 @@ def test_wait_low_on_a_gpiod_line_follows_the_edges(fake_gpiod):
     req.values[17] = "ACTIVE"
     req.wait_edge_events = lambda timeout: (setattr(t, "now", t.now + timeout) or False)
     assert drdy.wait_low(0.005) is False
+
+
+def test_a_line_keeps_only_its_last_transitions():
+    """A CS line toggles about a thousand times a second in a service: its trace is bounded
+    (the last TRANSITIONS_KEPT levels), not a list that grows for as long as it runs."""
+    from sim.devices.gpio import TRANSITIONS_KEPT
+
+    t = FakeTime()
+    line = EmulatedLine("BCM22", 1, clock=t.clock, sleep=t.sleep)
+    for k in range(3 * TRANSITIONS_KEPT):
+        t.now = k * 1e-3
+        line.set_value(k % 2)
+    assert len(line.transitions) == TRANSITIONS_KEPT
+    assert line.transitions[-1] == (pytest.approx((3 * TRANSITIONS_KEPT - 1) * 1e-3), 1)
+    assert line.transitions[0][0] == pytest.approx(2 * TRANSITIONS_KEPT * 1e-3)

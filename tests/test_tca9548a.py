@@ -185,7 +185,7 @@ def test_stuck_channel_takes_the_bus_down_until_reset():
     with pytest.raises(DeviceNotFound):  # and no other channel can be selected
         ch5.read_byte_data(0x28, 0x00)
     mux.reset()
-    assert emu.control == 0x00 and reset.transitions == [(0.0, 0), (1e-6, 1)]  # >= 6 ns
+    assert emu.control == 0x00 and list(reset.transitions) == [(0.0, 0), (1e-6, 1)]  # >= 6 ns
     assert ch5.read_byte_data(0x28, 0x00) == 0xA0
     assert len(bus.read_i2c_block_data(0x60, 0x00, 24)) == 24
 

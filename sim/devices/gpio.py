@@ -6,15 +6,21 @@ it with ``set_value`` (CS, RESET) and the emulated chip hears every change throu
 chip's state and clock at each read) and the host reads it with ``get_value``/``wait_low``.
 A chip that knows when its level will next fall (an ADC's next conversion) says so
 (``drive(source, next_low)``), and ``wait_low`` sleeps until then, as the real line blocks on
-its falling edge, instead of polling every ``poll_s`` (a 20 kHz Python loop that took a fifth
-of a core per emulated ADC).
-Every level the host drives is kept in ``transitions`` as (time, level) for traces.
+its falling edge, instead of polling every ``poll_s`` (a 20 kHz Python loop in every valve
+and wire service: 2-3 % of a core each, measured).
+The last ``TRANSITIONS_KEPT`` levels the host drove are kept in ``transitions`` as (time,
+level) for traces (all of them were, without bound: a valve service's monitor scan toggles CS
+about 1200 times a second, some hundreds of megabytes an hour by estimate).
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
+
+#: how many of the levels the host drove a line keeps (``EmulatedLine.transitions``)
+TRANSITIONS_KEPT = 1000
 
 
 class EmulatedLine:
@@ -47,7 +53,7 @@ class EmulatedLine:
         self._source: Callable[[], int] | None = None
         self._next_low: Callable[[], float | None] | None = None
         self._listeners: list[Callable[[int, int], None]] = []
-        self.transitions: list[tuple[float, int]] = []
+        self.transitions: deque[tuple[float, int]] = deque(maxlen=TRANSITIONS_KEPT)
 
     # --- the chip's side --------------------------------------------------------------------
 
