@@ -348,12 +348,12 @@ def _arm_hosts_file(lab: Lab, path: Path) -> str:
     emulation = 'arm_scenario = "arm3_circle"'
     controller = "control_rate_hz = 100.0, p_max_psi = 35.0"  # the scenario's
     groups = '[["base", "end1"], ["end2", "end3"]]'   # the hosts' IMUs
-    # t = 0 once both hosts read their chips (a late host's IMUs would miss the rest)
-    # the chambers follow what each valve host's DAC set (as softfuse sim --robot-file runs
+    # The chambers follow what each valve host's DAC set (as softfuse sim --robot-file runs
     # them): the fusion's input is then the plant's, slew limit and vents included. With the
     # plant on the controller's commands instead, as it was, the slew-limited pressures the
     # valves published and the fusion took were not the plant's, and the bends read 0.4-0.6
-    # deg against 0.05-0.10 on one host (the "split-host" error of issue 17's notes)
+    # deg against 0.05-0.10 on one host (the "split-host" error of issue 17's notes).
+    # t = 0 once both hosts read their chips (a late host's IMUs would miss the rest).
     world = ('scenario = "arm3_circle", imu_source = "service", setpoints = "valves", '
              'chip_readers = ["chain_imu", "chain_imu.2"]')
     imus_of = {"pi-low": '\nparams."chain_imu.2" = { robot_file = "arm3", devices = '
