@@ -150,7 +150,8 @@ def test_fuzzing_every_subscribed_key_of_a_running_sim(tmp_path):
         counts = [per_key[full] for per_key in errors.values() if full in per_key]
         assert counts, f"no service counted the bad messages on {k}"
         assert all(c == PER_KEY for c in counts), (k, counts)
-    assert result["restarts"] == {}  # nothing crashed
+    # nothing crashed (a service that fails logs one ERROR line: shown if one did)
+    assert result["restarts"] == {}, [ln for ln in err.splitlines() if " ERROR " in ln][-10:]
     # valid traffic unaffected: nothing lost, the estimate as good as without the fuzz
     for key, row in result["messages"].items():
         if "health" not in key:

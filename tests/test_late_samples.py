@@ -5,13 +5,20 @@ dropped and counted, and the prediction to now leaves nothing behind."""
 from __future__ import annotations
 
 import math
+import random
 
 import numpy as np
 import pytest
 
 from model.dynamics import static_torque_balance
 from model.parameters import NOMINAL
-from services.fusion.core import FusionCore, FusionSettings, SensorSettings
+from services.fusion.core import (
+    MIN_SUBSTEP_S,
+    FusionCore,
+    FusionSettings,
+    ModelCorrection,
+    SensorSettings,
+)
 
 PERIOD_S = 0.01
 
@@ -226,3 +233,112 @@ def test_a_sample_just_after_the_grid_does_not_loosen_the_published_estimate():
     window's and the published sigma(theta) went from 2.1 to 8.7 mrad."""
     near, far = _published_sigmas(0.0001), _published_sigmas(0.002)
     assert np.median(near) <= 1.2 * np.median(far)
+
+
+def _stalled_run(seed: int, duration_s: float = 20.0):
+    """The default fusion on a 0.7 Hz swing (the pressures hold the mean: the model is off,
+    so its learnt correction carries the gyro's outages), through a process's life under
+    load: up to seven stalls of 0.05-1.5 s in which every sample comes late, at once at its
+    end, 2 % of wire and pressure samples lost, stamps jittered by 0.5 ms, and ticks now and
+    then 0.2 or 0.8 s apart. Returns the core and per tick (estimate, true angle)."""
+    rng = random.Random(seed)
+    noise = np.random.default_rng(seed)
+    hold = static_torque_balance(0.2, NOMINAL) / NOMINAL.alpha_nm_per_pa
+    stalls = [(rng.uniform(0.0, duration_s), rng.uniform(0.05, 1.5))
+              for _ in range(rng.randrange(0, 8))]
+
+    def arrival(t: float) -> float:
+        a = t + 0.001 + rng.expovariate(1.0 / 0.002)
+        for start, length in stalls:
+            if start <= t < start + length:
+                a = max(a, start + length + rng.uniform(0.0, 0.01))
+        return a
+
+    def truth(t: float) -> tuple[float, float]:
+        phase = 2.0 * math.pi * 0.7 * t
+        return 0.2 + 0.05 * math.sin(phase), 0.05 * 2.0 * math.pi * 0.7 * math.cos(phase)
+
+    samples = []
+    for k in range(int(duration_s / PERIOD_S)):
+        t = k * PERIOD_S + rng.gauss(0.0, 0.0005)
+        q, w = truth(t)
+        n = noise.normal(size=5)
+        samples.append((arrival(t), "imu", t, (q + 0.01 * n[0], q, w + 0.002 * n[1], 0.0)))
+        if rng.random() < 0.98:
+            samples.append((arrival(t + 0.003), "wire", t + 0.003, (q + 0.001 * n[2],)))
+        if rng.random() < 0.98:
+            samples.append((arrival(t + 0.006), "pressure", t + 0.006,
+                            (50.0 * n[3], 50.0 * n[4], hold + 20.0 * n[0])))
+    samples.sort(key=lambda s: s[0])
+    core = FusionCore(settings=FusionSettings())
+    i, now = 0, 0.0
+    out = []
+    while now < duration_s:
+        now += rng.choice([PERIOD_S] * 20 + [0.002, 0.03, 0.2, 0.8])
+        while i < len(samples) and samples[i][0] <= now:
+            a, channel, stamp, value = samples[i]
+            {"imu": core.add_imu, "wire": core.add_wire, "pressure": core.add_pressure}[
+                channel](stamp, *(value if channel != "pressure" else (value,)), t_arrival_s=a)
+            i += 1
+        result = core.tick(now).get(core.primary)
+        if result is not None:
+            out.append((result, truth(now)[0]))
+    return core, out
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_stalls_and_skipped_ticks_never_make_the_estimate_nonfinite(seed):
+    """Seeds 0 and 5 went to NaN (and a fusion service that publishes NaN fails): a frontier
+    a rounding short of a grid time made a sub-step of 5e-15 s, whose learnt rate correction
+    nu / Gamma was 1e8 N m unweighted; the next IMU outage ran the model on it."""
+    errors = []
+    core, estimates = _stalled_run(seed)
+    for result, q in estimates:
+        assert all(math.isfinite(v) for v in result.x), result
+        assert all(math.isfinite(v) for v in np.ravel(result.P)), result
+        errors.append(result.x[0] - q)
+    assert len(errors) > 250  # a tick every 50 ms on average
+    # during a stall the estimate is predicted on the model alone: off, but bounded
+    rms_deg = math.degrees(float(np.sqrt(np.mean(np.square(errors)))))
+    print(f"seed {seed}: {len(errors)} ticks, rms {rms_deg:.3f} deg")
+    assert rms_deg < 2.0
+    # no committed sub-step is a sliver (its rows would be fused twice in no time)
+    assert min(h[2] for h in core._history) >= MIN_SUBSTEP_S
+
+
+def test_a_sliver_of_a_step_teaches_the_model_correction_nothing():
+    correction = ModelCorrection(NOMINAL)
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        x = [0.2 + 0.05 * rng.normal(), 0.1 * rng.normal()]
+        correction.learn(x, (0.0, 0.0, 6e4), PERIOD_S, 1e-3 * rng.normal())
+    x = [0.2, 0.05]
+    before = correction.torque(x, (0.0, 0.0, 6e4))
+    correction.learn(x, (0.0, 0.0, 6e4), 5e-15, 1e-4)  # a gyro row's noise over no time
+    assert correction.torque(x, (0.0, 0.0, 6e4)) == pytest.approx(before, abs=1e-6)
+
+
+def test_an_estimator_whose_state_is_lost_to_nan_restarts_on_the_measurements():
+    """The safety net under the two fixes above: whatever made a state non-finite, the
+    next sub-step puts the estimator back on the measurements, counts it and says so."""
+    samples = sorted(_samples(), key=lambda s: s[0])
+    core = FusionCore(settings=_settings())
+    poisoned = False
+    results = []
+    for m in range(1, 100):
+        now = m * PERIOD_S + 0.0005
+        for s in [s for s in samples if now - PERIOD_S < s[0] <= now]:
+            _feed(core, *s[1:])
+        if m == 50:
+            est = core.estimators["rekf"]
+            est.x = [math.nan, est.x[1]]  # as an overflow would leave it
+            poisoned = True
+        result = core.tick(now).get("rekf")
+        if poisoned and result is not None:
+            results.append(result)
+    assert results and all(math.isfinite(v) for r in results for v in r.x)
+    assert core.counters()["nonfinite_restarts"] == 1
+    assert [e.kind for e in core.events if e.source == "rekf"] == ["restarted"]
+    # started on the measurements: at the angle within the accelerometer's noise
+    q_true = 0.2 + 0.05 * math.sin(2.0 * math.pi * 0.7 * 0.99)
+    assert abs(results[-1].x[0] - q_true) < 0.02

@@ -121,6 +121,9 @@ class SensorSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
 #: the angle by dt times the rate's error
 IMU_FROZEN_S = 0.08
 
+#: the shortest span committed as a sub-step of its own [s]; a shorter one waits for the next
+MIN_SUBSTEP_S = 1e-6
+
 
 def _default_sensors() -> dict[str, SensorSettings]:
     """The default measurement model: accelerometer and wire angles, the gyro as a rate.
@@ -232,17 +235,20 @@ class Ewls:
         self.count = 0
         self._theta: list[float] | None = None
 
-    def add(self, phi: tuple[float, ...], y: float, dt_s: float) -> None:
+    def add(self, phi: tuple[float, ...], y: float, dt_s: float, weight: float = 1.0) -> None:
+        """One sample y = theta . phi + e, after dt_s of forgetting; ``weight`` is its
+        inverse noise variance relative to a sample of weight 1 (weighted least squares)."""
         keep = math.exp(-dt_s / self.window_s)
         self._theta = None
         s, b = self.s, self.b
         for i, p in enumerate(phi):
-            b[i] = keep * b[i] + p * y
+            wp = weight * p
+            b[i] = keep * b[i] + wp * y
             row = s[i]
             for j, q in enumerate(phi):
-                row[j] = keep * row[j] + p * q
-        self.yy = keep * self.yy + y * y
-        self.w = keep * self.w + 1.0
+                row[j] = keep * row[j] + wp * q
+        self.yy = keep * self.yy + weight * y * y
+        self.w = keep * self.w + weight
         self.count += 1
 
     def state(self) -> tuple:
@@ -306,6 +312,7 @@ class ModelCorrection:
     """
 
     MIN_SAMPLES = 100  # one second of gyro at 100 Hz before it is used
+    REFERENCE_STEP_S = 0.01  # a step this long has weight 1 in the fit
 
     def __init__(self, joint: JointParameters, window_s: float = 5.0) -> None:
         self.joint = joint
@@ -329,8 +336,19 @@ class ModelCorrection:
 
     def learn(self, x_from: list[float], u_pa: tuple[float, float, float], dt_s: float,
               innovation: float) -> None:
-        """One fused rate row: its innovation after the step of dt_s from x_from under u."""
-        self.fit.add(self._phi(x_from, u_pa), innovation / self.gamma(dt_s), dt_s)
+        """One fused rate row: its innovation after the step of dt_s from x_from under u.
+
+        The innovation has the gyro's noise whatever the step, so tau_m = nu / Gamma has
+        that noise over Gamma(dt_s): the sample is weighted by Gamma^2 (relative to a
+        REFERENCE_STEP_S step). A sliver of a step (dt_s of 1e-15 s, a sub-step between two
+        grid times that differ by a rounding) then counts for nothing, where unweighted its
+        nu / Gamma of 1e8 N m would throw the fit, and the model the gyro outage after it
+        runs on, off by orders of magnitude."""
+        gamma = self.gamma(dt_s)
+        if gamma == 0.0:
+            return
+        weight = (gamma / self.gamma(self.REFERENCE_STEP_S)) ** 2
+        self.fit.add(self._phi(x_from, u_pa), innovation / gamma, dt_s, weight)
 
     def torque(self, x: list[float], u_pa: tuple[float, float, float]) -> float:
         """The missing torque at x under u [N m] (0 until it has learnt MIN_SAMPLES)."""
@@ -660,8 +678,10 @@ class FusionEvent:
     findings, a channel ("imu", "wire", "pressure"). ``kind``: a row's or the input's new
     status ("fused", "frozen", "absent", "gated", "nonfinite"; the input's "ok", "stale",
     "frozen", "absent"), "spike" (a sample taken out; ``t_s`` its stamp), "taken_back" (a row
-    eased back in after an outage), or a clock check's "clock_step" (``size`` the step, s),
-    "clock_drift" (``size`` the drift, s/s), "released", "rejected" (``size`` the count).
+    eased back in after an outage), "restarted" (``source`` an estimator whose state was no
+    longer finite, put back on the measurements), or a clock check's "clock_step" (``size``
+    the step, s), "clock_drift" (``size`` the drift, s/s), "released", "rejected" (``size``
+    the count).
     Row statuses are the primary estimator's.
     """
 
@@ -750,6 +770,7 @@ class FusionCore:
             self._learn_delay_s / self.settings.max_substep_s) + 2))
         self.rewinds = 0  # freezes undone
         self.replays = 0  # ticks that replayed late samples
+        self.nonfinite_restarts = 0  # estimators put back on the measurements after a NaN
         self._t_asked_s = -math.inf  # the newest estimation time asked for (``tick``)
         #: per estimator, each row's result at the newest committed sub-step
         self._last_rows: dict[str, dict[str, RowResult]] = {n: {} for n in self.estimators}
@@ -877,9 +898,11 @@ class FusionCore:
         re-acquisitions, ticks with ``missing_input`` (no pressure yet), sub-steps with
         ``unknown_input`` (missing, stale or frozen), estimators ``reacquired`` (restarted
         after every angle row was gated out for reacquire_after_s), ticks that ``replayed``
-        late samples."""
+        late samples, estimators restarted on a state that was no longer finite
+        (``nonfinite_restarts``)."""
         out = {"missing_input": self.missing_input, "unknown_input": self.unknown_input,
-               "reacquired": self.reacquisitions, "replayed": self.replays}
+               "reacquired": self.reacquisitions, "replayed": self.replays,
+               "nonfinite_restarts": self.nonfinite_restarts}
         for name, channel in self.channels.items():
             s = channel.stats
             check = self.clocks[name]
@@ -985,6 +1008,24 @@ class FusionCore:
             self._gated_since[name] = None
             self._ramps[name].clear()
             self.reacquisitions += live
+
+    def _catch_nonfinite(self, name: str, est: Estimator, t_s: float, rows: list[Row],
+                         live: bool) -> None:
+        """A safety net: an estimator whose state or covariance is no longer finite (an
+        overflow no input should reach) is put back to before this sub-step and started on
+        the measurements' angle and rate if there are any; counted (``nonfinite_restarts``)
+        and an event ("restarted"), so that what is published stays a number and the fault
+        is seen, where a NaN would fail the service on its next estimate."""
+        x, p = est.output()
+        if all(math.isfinite(v) for v in x) and all(math.isfinite(v) for r in p for v in r):
+            return
+        est.__dict__.update(_estimator_state_copy(self._history[-1][3][0][name]))
+        if any(r.index == ANGLE for r in rows):
+            self._start_from(est, rows)
+        self._ramps[name].clear()
+        if live:
+            self.nonfinite_restarts += 1
+            self.events.append(FusionEvent(t_s, name, "restarted"))
 
     def _input_at(self, t_s: float, count: bool = True) -> tuple[tuple[float, float, float], str]:
         """The input held at t_s and its status: "ok", "absent" (none yet, counted when
@@ -1224,6 +1265,7 @@ class FusionCore:
                 self._to_learn.append((t1, self.wire_calibrations[name].learn,
                                        (wire_row.z, wire_slope, est.output()[0][0], dt)))
             self._watch_gates(name, est, t1, rows, row_results, live)
+            self._catch_nonfinite(name, est, t1, rows, live)
             for row_name, why in missing.items():
                 status = "rejected" if why == "frozen" else "absent"
                 last_rows[name][row_name] = RowResult(row_name, status, 0.0, 0.0, 0.0, why)
@@ -1374,7 +1416,9 @@ class FusionCore:
         limit = min(t_est_s, frontier)
         step = self.settings.max_substep_s
         target = min(limit, math.floor(limit / step + 1e-9) * step)
-        if target > self.t_s:
+        # (a frontier a rounding short of a grid time leaves a sliver to the next one: not a
+        # sub-step of its own, whose rows would be fused twice in 1e-15 s)
+        if target > self.t_s + MIN_SUBSTEP_S:
             newest = max(newest, self._commit(target, last_rows))
         outputs, tail_rows = None, None
         if t_est_s > self.t_s:
