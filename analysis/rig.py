@@ -30,6 +30,16 @@ class RigConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields
     imu: ImuAngleSettings = msgspec.field(default_factory=ImuAngleSettings)
     fusion: FusionSettings = msgspec.field(default_factory=FusionSettings)
 
+    def __post_init__(self) -> None:
+        # the kinematic estimator models the accelerometer angle's error as slow exactly as
+        # long as the IMU angles low-pass it: one number in two tables, which must agree
+        tau_imu, tau_fusion = self.imu.accel_tau_s, self.fusion.kinematic.accel_error_tau_s
+        if tau_imu != tau_fusion:
+            raise ValueError(
+                f"must agree with imu.accel_tau_s ({tau_imu!r}): the accelerometer angle is "
+                f"low-passed over that long, so its error is correlated over it; got "
+                f"{tau_fusion!r} - at `$.fusion.kinematic.accel_error_tau_s`")
+
 
 def preset_path(name: str) -> Path:
     """A rig preset shipped in analysis/rigs/ (``imu_hinge``)."""

@@ -96,13 +96,14 @@ def test_mocap_lag_is_estimated_and_lag_correction_never_hurts(replays, name):
 
 
 @needs_data
-@pytest.mark.parametrize(("name", "bound_deg"), [("rigid", 1.2), ("nonrigid", 2.6)])
-def test_kinematic_estimator_beats_the_gyro_and_the_complementary_filter(replays, name,
-                                                                         bound_deg):
-    """At least 15 % below the gyro alone and the complementary filter on each recording, as
-    recorded and lag-corrected (measured: 55 % and 40 % below on the rigid recording, 79 % and
-    31 % on the non-rigid one). The bounds: the issue's target on the rigid recording
-    (1.2 deg; measured 0.852), and on the non-rigid one 2.6 deg (measured 2.379)."""
+@pytest.mark.parametrize(("name", "bound_deg"), [("rigid", 1.2), ("nonrigid", 2.5)])
+def test_kinematic_estimator_beats_the_gyro_and_matches_the_complementary_filter(
+        replays, name, bound_deg):
+    """Within the issue's targets (1.2 deg rigid, 2.5 non-rigid; measured 0.516 and 2.204:
+    0.852 and 2.379 before the rig low-passed gravity and modelled its slow error), at least
+    15 % below the gyro alone as recorded and lag-corrected (73 % and 80 % below), and
+    within 5 % of the complementary filter on the same low-passed angles (1.2 % and 2.0 %
+    above it: the strict target is the xfail below)."""
     r = replays[name]
     assert r.default == "kinematic"
     assert "complementary" in r.peers
@@ -110,10 +111,17 @@ def test_kinematic_estimator_beats_the_gyro_and_the_complementary_filter(replays
     print(f"\n{name}: {rmse}")
     assert rmse["kinematic"] <= bound_deg
     assert rmse["kinematic"] <= 0.85 * rmse["gyro"]
-    assert rmse["kinematic"] <= 0.85 * rmse["complementary"]
+    assert rmse["kinematic"] <= 1.05 * rmse["complementary"]
     lag_corrected = r.rmse_mocap_deg_lag_corrected
     assert lag_corrected["kinematic"] <= 0.85 * lag_corrected["gyro"]
-    assert lag_corrected["kinematic"] <= 0.85 * lag_corrected["complementary"]
+    assert lag_corrected["kinematic"] <= 1.05 * lag_corrected["complementary"]
+
+
+@needs_data
+def test_rigid_lag_corrected_error_is_within_the_target(replays):
+    """Issue 14's target for hinge-trial2 rigid, lag-corrected: <= 0.5 deg (0.468; VQF with
+    the hinge's heading correction 0.430)."""
+    assert replays["rigid"].rmse_mocap_deg_lag_corrected["kinematic"] <= 0.5
 
 
 @needs_data
@@ -123,13 +131,15 @@ def test_consistency_figures_are_reported(replays, name):
     doc = r.as_json()
     json.dumps(doc, allow_nan=False)  # NaN would be null: strict JSON
     coverage = doc["coverage_2sigma"]["kinematic"]
-    assert 0.0 < coverage <= 1.0
+    # the low-passed accelerometer's slow error is a state (its prior conservative): the
+    # 2-sigma band holds the truth (1.00 and 0.98; fused as white noise: 0.59 and 0.27)
+    assert 0.9 <= coverage <= 1.0
     nis = doc["mean_nis"]["kinematic"]
     assert set(nis) == {"accel"}  # the gyro rate is the input: no innovation, no NIS
-    # the accelerometer's variance is matched to its own innovations, then inflated for their
-    # autocorrelation (each carries less than one independent sample's worth): the mean NIS
-    # of single updates is at most about 1, never the tens of an overconfident row
-    assert 0.05 < nis["accel"] < 1.5
+    # one-step innovations of a smooth error are small against a Gauss-Markov model of its
+    # variance (estimators.KinematicTuning.accel_error_std_rad): well below 1 (0.02 and
+    # 0.18), never the tens of an overconfident row
+    assert 0.005 < nis["accel"] < 1.5
     assert 0.0 <= doc["rejected_share"]["kinematic"]["accel"] < 0.1
 
 
@@ -146,7 +156,7 @@ def test_vqf_peer_runs_and_is_scored_like_the_estimators(replays):
 
 @needs_data
 def test_kinematic_estimator_beats_vqf_on_the_nonrigid_recording(replays):
-    """The soft mounts: at or below VQF 6D as recorded and lag-corrected (measured 2.379
+    """The soft mounts: at or below VQF 6D as recorded and lag-corrected (measured 2.204
     against 2.615)."""
     pytest.importorskip("vqf")
     r = replays["nonrigid"]
@@ -155,22 +165,29 @@ def test_kinematic_estimator_beats_vqf_on_the_nonrigid_recording(replays):
 
 
 @needs_data
-@pytest.mark.xfail(strict=True, reason="issue 14 item 7, open: on the rigid recording VQF "
-                   "6D gets 0.475 deg (0.431 lag-corrected), the kinematic estimator 0.852 "
-                   "(0.819). It fuses the accelerometer as an angle in each IMU's own axes, "
-                   "which a moving hand's accelerations bias (a centripetal one has a sign "
-                   "the geometry fixes; the accelerometer angle's median error per 2 s of "
-                   "motion averages +1.3 deg here); VQF low-passes the specific force "
-                   "rotated into the gyro's almost inertial frame (tauAcc 3 s; vqf's "
-                   "updateAcc), where linear acceleration averages out. The same filter "
-                   "(model.inertial_gravity, the tracker's accel_tau_s) at 3 s gives 0.541 "
-                   "(0.495), at 5 s 0.522 (0.474), and makes every simulated scenario and the "
-                   "family worse (REKF family median 0.097 -> 0.237 deg): its slow error is "
-                   "fused as white noise, so it stays off by default.")
-def test_kinematic_estimator_beats_vqf_on_the_rigid_recording(replays):
+@pytest.mark.xfail(strict=True, reason="issue 14 item 7, open: the rig now low-passes gravity "
+                   "in the gyro's frame over 3 s (model.inertial_gravity, VQF's tauAcc) and the "
+                   "kinematic estimator carries the low-passed angle's slow error as a "
+                   "Gauss-Markov state: 0.516 deg (0.852 before), but VQF 6D gets 0.475 and "
+                   "the complementary filter on the same angles 0.510. The error's variance is "
+                   "a conservative prior (coverage 1.00, mean NIS 0.02): matched to the "
+                   "innovations it fell too low and the estimate followed the accelerometer "
+                   "(0.67-0.73 deg; estimators.KinematicTuning.accel_error_std_rad)")
+def test_kinematic_estimator_beats_vqf_and_the_complementary_filter_on_the_rigid_recording(
+        replays):
     pytest.importorskip("vqf")
     r = replays["rigid"]
-    assert r.rmse_mocap_deg["kinematic"] <= r.rmse_mocap_deg["vqf"]
+    assert r.rmse_mocap_deg["kinematic"] <= min(r.rmse_mocap_deg["vqf"],
+                                                r.rmse_mocap_deg["complementary"])
+
+
+@needs_data
+@pytest.mark.xfail(strict=True, reason="issue 14 item 7, open: on the non-rigid recording the "
+                   "complementary filter on the same low-passed angles gets 2.160 deg, the "
+                   "kinematic estimator 2.204 (VQF 6D 2.615)")
+def test_kinematic_estimator_beats_the_complementary_filter_on_the_nonrigid_recording(replays):
+    r = replays["nonrigid"]
+    assert r.rmse_mocap_deg["kinematic"] <= r.rmse_mocap_deg["complementary"]
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -125,6 +125,28 @@ class KinematicTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_
     adaptive_var_max_rad2 : float
         Upper bound of an adapted row variance: (30 deg)^2, an accelerometer angle worth
         nothing; the bound only keeps the gain from underflowing.
+    accel_error_tau_s : float
+        0: the accelerometer angle's error is white (its variance matched over
+        ``adaptive_window_s``). > 0: the imu service low-passes the specific force in an
+        almost inertial frame with this time constant (its ``accel_tau_s``,
+        model.inertial_gravity; a rig file sets both, and they must agree), so the angle's
+        error is slow, correlated over about this long: it is a state of its own, a
+        first-order Gauss-Markov process (``GyroDrivenKF``).
+    accel_error_std_rad : float
+        That process's stationary standard deviation: how far a moving arm's low-passed
+        accelerometer angle is off, slowly. A prior, not matched, because both ways tried to
+        match it fail on hinge-trial2. One-step innovations understate it (the low-passed
+        error is smoother than a Gauss-Markov process of its variance, a low-pass of the
+        strokes' errors, which are themselves correlated over a stroke: its increments
+        understate it by about dt / (2 x a stroke)); matched to them it fell to its lower
+        bound in 20 s and the estimate followed the accelerometer (rigid 0.68 deg, against
+        0.52 with the prior). Matched to the accelerometer's departure from the gyro's turn
+        over 3 tau, it came out at 0.9 deg where the error is calm and then gated the
+        accelerometer out through a vigorous stretch until the estimator restarted (rigid
+        0.67, non-rigid 2.58 deg). The error is neither stationary nor as short as tau; a
+        conservative prior lets the gyro carry the strokes. 0.1 rad (the hinge rig's raw
+        accelerometer std) gives 0.52 / 2.20 deg with 2-sigma coverage 1.00 / 0.98
+        (rigid / non-rigid); 0.05 and 0.2 rad give 0.54 and 0.58 deg on the rigid one.
     """
 
     rate_noise_psd_rad2_per_s: float = 1e-5
@@ -133,8 +155,16 @@ class KinematicTuning(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_
     adaptive_window_s: float = 1.0
     adaptive_var_min_rad2: float = 1.2e-5
     adaptive_var_max_rad2: float = 0.27
+    accel_error_tau_s: float = 0.0
+    accel_error_std_rad: float = 0.1
 
     def __post_init__(self) -> None:
+        if not (self.accel_error_tau_s >= 0.0 and math.isfinite(self.accel_error_tau_s)):
+            raise ValueError("accel_error_tau_s must be a finite time constant >= 0 s, got "
+                             f"{self.accel_error_tau_s!r}")
+        if not (self.accel_error_std_rad > 0.0 and math.isfinite(self.accel_error_std_rad)):
+            raise ValueError("accel_error_std_rad must be a finite number > 0, got "
+                             f"{self.accel_error_std_rad!r}")
         if not (self.adaptive_window_s >= 0.0 and math.isfinite(self.adaptive_window_s)):
             raise ValueError("adaptive_window_s must be a finite number >= 0, got "
                              f"{self.adaptive_window_s!r}")
@@ -723,11 +753,21 @@ class GyroDrivenKF(Estimator):
     held_s: float = 0.0  # how long the rate has been held (steps with no rate row)
     #: per angle row, the variance it was last fused with (the adapted R; diagnostics)
     adapted_var: dict[str, float] = field(default_factory=dict, repr=False)
+    #: with ``accel_error_tau_s``: the accelerometer angle's error e and its covariances
+    #: with (theta, b, e) as (P_theta_e, P_b_e, P_e_e); e starts at 0 with its stationary
+    #: variance
+    accel_error: float = 0.0
+    accel_error_cov: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.x = [self.x[0], 0.0]
         self.P = [[self.P[0][0], 0.0], [0.0, self.kinematic.initial_bias_var_rad2_per_s2]]
+        self._reset_accel_error()
+
+    def _reset_accel_error(self) -> None:
+        self.accel_error = 0.0
+        self.accel_error_cov = (0.0, 0.0, self.kinematic.accel_error_std_rad ** 2)
 
     def start(self, angle_rad: float, rate_rps: float) -> None:
         self.x = [angle_rad, 0.0]
@@ -737,6 +777,7 @@ class GyroDrivenKF(Estimator):
         self.windows = {}
         self.adapted_var = {}
         self.held_s = 0.0
+        self._reset_accel_error()
 
     def predict(self, u_pa: Vec3, dt_s: float, rows: list[Row] | None = None) -> None:
         omega_before = self.omega_gyro_rps
@@ -767,13 +808,26 @@ class GyroDrivenKF(Estimator):
         self.x = [theta + turn - dt_s * b, b]
         self.x_prior, self.P_prior = self.x, self.P
         self.clock_s += dt_s
+        if k.accel_error_tau_s > 0.0:
+            # e_k+1 = phi e_k + w, phi = exp(-dt / tau), var(w) = var_e (1 - phi^2): the
+            # exact discretisation of a first-order Gauss-Markov process of stationary
+            # variance var_e. With F = [[1, -dt, 0], [0, 1, 0], [0, 0, phi]] the (theta, b)
+            # block is propagated above, and F P F^T's last column is this
+            phi = math.exp(-dt_s / k.accel_error_tau_s)
+            p02, p12, p22 = self.accel_error_cov
+            self.accel_error *= phi
+            self.accel_error_cov = (phi * (p02 - dt_s * p12), phi * p12,
+                                    phi * phi * p22
+                                    + k.accel_error_std_rad ** 2 * (1.0 - phi * phi))
 
     def update(self, rows: list[Row]) -> list[RowResult]:
         results = []
         for row in rows:
             if row.index != ANGLE:
                 continue
-            if self.kinematic.adaptive_window_s > 0.0 and math.isfinite(row.z) and (
+            if self.kinematic.accel_error_tau_s > 0.0:
+                results.append(self._update_with_error_state(row))
+            elif self.kinematic.adaptive_window_s > 0.0 and math.isfinite(row.z) and (
                     math.isfinite(row.r_var) and row.r_var > 0.0):
                 results += self._update_adapted(row)
             else:
@@ -820,6 +874,46 @@ class GyroDrivenKF(Estimator):
         if cut:
             del window[:cut]
         return results
+
+    def _update_with_error_state(self, row: Row) -> RowResult:
+        """One angle row with the accelerometer's error a state (``accel_error_tau_s``).
+
+        The state is (theta, b, e): the accelerometer row is z = theta + e + v (H = (1, 0,
+        1)), any other angle row z = theta + v (H = (1, 0, 0)); v is white, of the rest
+        variance ``adaptive_var_min_rad2`` for the accelerometer (its slow error is e: the
+        row's own variance, std and |a| excess term, is not used) and of the row's own
+        variance for the others. Coloured measurement noise by state augmentation (Bryson
+        and Henrikson 1968, "Estimation using sampled data containing sequentially correlated
+        noise", J. Spacecraft 5(6); Gelb, "Applied Optimal Estimation", 1974, sec 4.4): the
+        gyro carries the angle over times shorter than tau, the accelerometer over longer
+        ones, as VQF's low-passed inclination correction does, and theta's variance holds
+        what e leaves unknown, so that the 2-sigma band is honest where the white row's
+        was not (hinge-trial2 rigid: coverage 0.59 white, 0.18 low-passed but fused as
+        white, 1.00 here)."""
+        z, name = row.z, row.name
+        (p00, p01), (_, p11) = self.P
+        p02, p12, p22 = self.accel_error_cov
+        on_e = 1.0 if name == "accel" else 0.0
+        r = self.kinematic.adaptive_var_min_rad2 if on_e else row.r_var
+        if not (math.isfinite(z) and math.isfinite(row.r_var) and row.r_var > 0.0):
+            self.rejected_nonfinite += 1
+            return RowResult(name, "rejected", 0.0, p00 + max(row.r_var, 0.0), 0.0, "nonfinite")
+        h0, h1, h2 = p00 + on_e * p02, p01 + on_e * p12, p02 + on_e * p22  # P H^T
+        s = h0 + on_e * h2 + r
+        innovation = z - self.x[0] - on_e * self.accel_error
+        nis = innovation * innovation / s
+        if nis > row.gate_nis:
+            return RowResult(name, "rejected", innovation, s, nis, "gated")
+        k0, k1, k2 = h0 / s, h1 / s, h2 / s
+        self.x = [self.x[0] + k0 * innovation, self.x[1] + k1 * innovation]
+        self.accel_error += k2 * innovation
+        # P - P H^T H P / S (the optimal gain: symmetric, and the Joseph form's equal)
+        p00, p01, p11 = p00 - h0 * k0, p01 - h0 * k1, p11 - h1 * k1
+        self.P = [[p00, p01], [p01, p11]]
+        self.accel_error_cov = (p02 - h0 * k2, p12 - h1 * k2, p22 - h2 * k2)
+        self.x_post, self.P_post = self.x, self.P
+        self.adapted_var[name] = r
+        return RowResult(name, "fused", innovation, s, nis)
 
     def output(self) -> tuple[list[float], Matrix]:
         (p00, p01), (_, p11) = self.P
