@@ -3,7 +3,9 @@ runs (open and closed loop).
 
 A benchmark, not a timed test: it measures on this machine and reports; nothing asserts on it.
 One fusion step is a predict plus an update with three measurements (accelerometer angle,
-gyro rate, wire angle) of each estimator on the same PCC model, and of filterpy's
+gyro rate, wire angle) of each estimator on the same PCC model, as the fusion runs it (the
+default FusionSettings: the process noise matched to the rate's innovations included), of the
+REKF with its noise fixed (``rekf_fixed_noise``: without the matching), and of filterpy's
 ExtendedKalmanFilter given that same model (its ``predict`` is linear, so the PCC step is
 supplied by overriding ``predict_x`` and ``F``, as DESIGN.md's pitfalls say).
 """
@@ -63,8 +65,10 @@ def bench_steps(n: int = 20000, rounds: int = 5) -> dict[str, float]:
     settings = FusionSettings()
     rows = [_rows(k) for k in range(64)]
     steps = {}
-    for name in ("rekf", "ekf", "ukf"):
-        est = make_estimator(name, settings.tuning, settings.rekf)
+    for name, adaptation in (("rekf", settings.adaptation), ("rekf_fixed_noise", None),
+                             ("ekf", settings.adaptation), ("ukf", settings.adaptation)):
+        est = make_estimator(name.removesuffix("_fixed_noise"), settings.tuning, settings.rekf,
+                             adaptation=adaptation)
 
         def one(k: int, est=est) -> None:
             r = rows[k % 64]
@@ -162,9 +166,10 @@ def run_bench(as_json: bool, *, chain: bool = False, png: str | None = None,
                           "eval_speed_x_realtime_closed_loop": round(speed_closed, 1),
                           "eval_startup_s": round(startup_s, 2)}))
         return 0
-    print("one fusion step (predict + update with 3 measurements), median:")
+    print("one fusion step (predict + update with 3 measurements, the noise matched to the "
+          "innovations as the fusion runs), median:")
     for name, us in steps.items():
-        print(f"  {name:13s} {us:7.2f} us")
+        print(f"  {name:16s} {us:7.2f} us")
     ratio = steps["filterpy_ekf"] / steps["rekf"]
     print(f"  rekf is {ratio:.1f}x faster than filterpy's EKF on the same model")
     print(f"one LQG controller step, median: {control_us:.2f} us (no Riccati solve in the loop)")

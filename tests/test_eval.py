@@ -151,7 +151,7 @@ def test_eval_command_rejects_unknown_names(short_file):
 
 def test_bench_reports_every_estimator():
     steps = bench_steps(200)
-    assert set(steps) == {"rekf", "ekf", "ukf", "filterpy_ekf"}
+    assert set(steps) == {"rekf", "rekf_fixed_noise", "ekf", "ukf", "filterpy_ekf"}
     assert all(v > 0 for v in steps.values())
 
 
