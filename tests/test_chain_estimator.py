@@ -10,13 +10,20 @@ bends the arm, not by a common mode that does not, its means robust to a spike.
 from __future__ import annotations
 
 import math
+import random
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 
-from analysis.chain_eval import EstimatorObserver, evaluate_chain, max_step_ratio, run_estimator
+from analysis.chain_eval import (
+    EstimatorObserver,
+    default_settings,
+    evaluate_chain,
+    max_step_ratio,
+    run_estimator,
+)
 from model import chain_generated as gen
 from model import chain_kinematics as ck
 from model.chain_dynamics import forward_kinematics
@@ -28,6 +35,7 @@ from sim.chain_scenario import (
     default_chain_scenarios_path,
     load_chain_scenarios,
     simulate,
+    twist_pressures_pa,
 )
 
 STATES = [
@@ -419,3 +427,64 @@ def test_the_rest_calibration_waits_for_imus_that_start_late():
                               ce.ChainFusionSettings(imu_wait_s=1.0))
     _tilted_rest(never, 2, imu_from_s=math.inf, until_s=3.0)
     assert never.calibrated and never.counters["calibration_without_imus"] == 1
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_after_a_stall_every_channel_is_taken_back_and_the_error_recovers(arm2_short, seed):
+    """The network (or the fusion's host) stalls now and then for up to 1.5 s: every sample
+    stamped in a stall comes at its end, at once and in each sensor's order (Zenoh keeps a
+    publisher's), the others 1-10 ms after their stamps; the fusion ticks every 10 ms, now
+    and then 0.2 or 0.8 s apart. Samples more than five steps old are left out (late) and
+    the estimate runs on the model meanwhile; then every channel, silent for longer than
+    take_back_after_s, is fused ungated at its first update. Before, a returning
+    accelerometer and wires were gated out for up to 2.5 s (max_consecutive_rejections):
+    with seed 4 segment 2's error grew from 1.4 to 3.8 deg at a sigma of 0.3 deg, with seed
+    0 to 3.75 deg."""
+    scenario, run = arm2_short
+    rng = random.Random(seed)
+    robot = scenario.model_robot()
+    angles = np.array([s.chamber_angles_rad for s in robot.chain.segments])
+    stalls = [(rng.uniform(3.0, 24.0), rng.uniform(0.05, 1.5))
+              for _ in range(rng.randrange(0, 6))]
+    readings = sorted([(r.t_stamp_s, 0, r) for r in run.imu if r is not None]
+                      + [(r.t_stamp_s, 1, r) for r in run.wire or [] if r is not None],
+                      key=lambda x: (x[0], x[1]))
+    last = [0.0, 0.0]
+    arrivals = []
+    for t, kind, r in readings:
+        a = t + 0.001 + rng.expovariate(1.0 / 0.002)
+        for start, length in stalls:
+            if start <= t < start + length:
+                a = max(a, start + length + rng.uniform(0.0, 0.01))
+        last[kind] = max(a, last[kind])
+        arrivals.append((last[kind], kind, r))
+    arrivals.sort(key=lambda x: x[0])
+    est = ce.ChainEstimator(robot.chain, robot.lags, default_settings(scenario))
+    i, tick, worst_after = 0, 0.0, 0.0
+    settled = [(start + length + 0.5, min([s for s, _ in stalls if s > start + length]
+                                          + [scenario.duration_s]))
+               for start, length in stalls]
+    while tick < scenario.duration_s:
+        tick += rng.choice([0.01] * 20 + [0.002, 0.03, 0.2, 0.8])
+        est.offer_pressure(tick, twist_pressures_pa(np.array([tick]), scenario, angles)[0])
+        while i < len(arrivals) and arrivals[i][0] <= tick:
+            _, kind, r = arrivals[i]
+            i += 1
+            if kind == 0:
+                est.offer_imu(r.t_stamp_s, r.accel_mps2, r.gyro_rps)
+            else:
+                est.offer_wire(r.t_stamp_s, r.lengths_m)
+        e = est.estimate(tick)
+        assert np.all(np.isfinite(e.q_rad)) and np.all(np.isfinite(e.bend_sigma_rad))
+        if any(lo <= tick < hi for lo, hi in settled):
+            true = np.array([np.interp(tick, run.t_s, c) for c in run.q_rad.T])
+            error = np.hypot(e.q_rad[0::2], e.q_rad[1::2]) - np.hypot(true[0::2], true[1::2])
+            worst_after = max(worst_after, float(np.degrees(np.abs(error).max())))
+    counts = est.channel_counts()
+    print(f"\nstalls {[(round(s, 2), round(n, 2)) for s, n in stalls]}: worst bend error from "
+          f"0.5 s after a stall to the next {worst_after:.2f} deg; late {est.counters['late']}; "
+          f"{counts}")
+    assert est.counters["late"] > 0
+    for kind in ("accel", "wire"):
+        assert min(counts[kind]["taken_back"]) >= 1, kind
+    assert worst_after < 1.0

@@ -129,7 +129,9 @@ Per channel (accelerometer j, gyro j, segment j's wires): Mahalanobis gating of 
 innovations, given the channels fused before it in the same update, against chi2(3) at
 ``gate_probability`` (a count of rejections per channel;
 ``max_consecutive_rejections`` in a row and the next sample is fused anyway: a filter that
-has lost a sensor for that long is more likely wrong than the sensor), and a noise variance
+has lost a sensor for that long is more likely wrong than the sensor; a channel with no update
+for ``take_back_after_s``, a sensor back from an outage or a stall, is fused ungated at its
+first), and a noise variance
 adapted from the accepted innovations (R = E[nu^2] - (H P H^T)_ii averaged over the channel's
 rows, an exponentially weighted mean over ``noise_window_s``, clipped to the channel's
 [min, max] sigma) as the planar fusion's covariance matching does for Q.
@@ -210,6 +212,14 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
         Chi2(3) quantile of the gate.
     max_consecutive_rejections : int
         A channel rejected this many times in a row is fused anyway.
+    take_back_after_s : float
+        A channel with no update for this long [s] (its sensor silent, or its samples too
+        late to fuse: a stalled network or host) is taken back ungated at its next update
+        (counted in ``channel_counts``'s ``taken_back``): the estimate ran on the model and
+        the others meanwhile, and its sigma knows the model's torque no better than it did,
+        so the first innovations of a returning sensor are the drift, not the sensor's fault.
+        0.5 s, above the wires' update period and the five steps after which an IMU sample
+        is late.
     stuck_after_s : float
         Once calibrated, a device whose readings have repeated exactly for this long [s] is
         stuck: its repeats are left out from then on (0: from the first repeat).
@@ -244,6 +254,7 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
     noise_window_s: float = 3.0
     gate_probability: float = 0.9999
     max_consecutive_rejections: int = 50
+    take_back_after_s: float = 0.5
     stuck_after_s: float = 0.1
     relinearise_rad: float = 0.2
     relinearise_min_age_s: float = 3.0
@@ -256,7 +267,7 @@ class ChainFusionSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
                     "accel_psd_rad2_per_s3", "yaw_sigma_rad", "initial_q_sigma_rad",
                     "initial_qd_sigma_rad_per_s", "initial_bias_sigma_rps", "noise_window_s",
                     "relinearise_rad", "relinearise_max_age_s", "imu_relinearise_hz",
-                    "imu_relinearise_rad")
+                    "imu_relinearise_rad", "take_back_after_s")
         for name in positive:
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -410,6 +421,9 @@ class _Channel:
     rejected: int = 0
     fused: int = 0
     consecutive: int = 0
+    taken_back: int = 0
+    #: the filter time of the channel's last update (fused or rejected); -inf before it
+    last_update_s: float = -math.inf
 
 
 @dataclass(slots=True)
@@ -962,6 +976,11 @@ class ChainEstimator:
                    * np.array([count for _, count in channels]))
         accept = np.ones(m, dtype=bool)
         limit = self.settings.max_consecutive_rejections
+        # a channel back after an outage is not gated (take_back_after_s)
+        returning = np.array([self.t_s - ch.last_update_s > self.settings.take_back_after_s
+                              and ch.last_update_s > -math.inf for ch, _ in channels])
+        for ch, _ in channels:
+            ch.last_update_s = self.t_s
         while True:
             rows = np.repeat(accept, 3)
             s_mat = hph[np.ix_(rows, rows)] if not accept.all() else hph.copy()
@@ -974,10 +993,11 @@ class ChainEstimator:
             white, info = dtrtrs(chol, np.concatenate(
                 [ph[:, rows].T, innovation[rows, None]], axis=1), lower=1)
             d2 = (white[:, -1] ** 2).reshape(-1, 3).sum(axis=1)
-            worst = int(np.argmax(d2))
+            gated = np.where(returning[accept], -math.inf, d2)
+            worst = int(np.argmax(gated))
             index = np.flatnonzero(accept)[worst]
             ch = channels[index][0]
-            if d2[worst] <= self._gate or ch.consecutive >= limit:
+            if gated[worst] <= self._gate or ch.consecutive >= limit:
                 break
             ch.rejected += 1
             ch.consecutive += 1
@@ -985,10 +1005,12 @@ class ChainEstimator:
             if not accept.any():
                 return
         w = min(self.period_s / self.settings.noise_window_s, 1.0)
-        for (ch, _), ok, sample in zip(channels, accept, samples, strict=True):
+        for (ch, _), ok, sample, back in zip(channels, accept, samples, returning,
+                                             strict=True):
             if ok:
                 ch.consecutive = 0
                 ch.fused += 1
+                ch.taken_back += int(back)
                 ch.variance = min(max(ch.variance + w * (sample - ch.variance), ch.lo), ch.hi)
         a = white[:, :-1]
         # x += P H^T S^-1 nu = a^T (L^-1 nu); P -= P H^T S^-1 H P = a^T a
@@ -1126,8 +1148,10 @@ class ChainEstimator:
     # ---- diagnostics -------------------------------------------------------------------
 
     def channel_counts(self) -> dict[str, dict[str, list[int]]]:
-        """Per channel kind, per segment: samples fused and rejected by the gate."""
-        return {kind: {"fused": [c.fused for c in chans], "rejected": [c.rejected for c in chans]}
+        """Per channel kind, per segment: samples fused and rejected by the gate, and how
+        often it was taken back after an outage (``take_back_after_s``)."""
+        return {kind: {"fused": [c.fused for c in chans], "rejected": [c.rejected for c in chans],
+                       "taken_back": [c.taken_back for c in chans]}
                 for kind, chans in self.channels.items()}
 
     def channel_sigmas(self) -> dict[str, list[float]]:

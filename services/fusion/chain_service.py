@@ -25,7 +25,8 @@ per segment (Dx, Dy), their rates and 2 x 2 covariance, bend and direction with 
 the mount yaw; the tip's position (model.chain_dynamics.forward_kinematics); whether the rest
 calibration is done; the newest sample's stamp. Nothing is published before the first sample.
 Health's counters: the estimator's dropped, partial and repeated (a stuck device's) samples per
-sensor, and this service's late and unknown-device messages.
+sensor, its channels taken back after an outage per kind (``taken_back.accel`` ...), and this
+service's late and unknown-device messages.
 """
 
 from __future__ import annotations
@@ -252,6 +253,8 @@ class ChainFusionService(Service):
                     **{f"repeated.{k}": v for k, v in c["repeated"].items()},
                     "late.imu": self.imus.late, "late.wire": self.wires.late,
                     "late.step": c["late"],
+                    **{f"taken_back.{kind}": sum(counts["taken_back"])
+                       for kind, counts in self.estimator.channel_counts().items()},
                     "calibration_without_imus": c["calibration_without_imus"],
                     "unknown_device": self.unknown}
 
