@@ -1016,7 +1016,9 @@ class FusionCore:
         the measurements' angle and rate if there are any; counted (``nonfinite_restarts``)
         and an event ("restarted"), so that what is published stays a number and the fault
         is seen, where a NaN would fail the service on its next estimate."""
-        x, p = est.output()
+        # on the estimator's own x and P (every one has them; output() builds new lists in the
+        # kinematic one, on every sub-step): finite there, its output is finite too
+        x, p = est.x, est.P
         if all(math.isfinite(v) for v in x) and all(math.isfinite(v) for r in p for v in r):
             return
         est.__dict__.update(_estimator_state_copy(self._history[-1][3][0][name]))
